@@ -1,0 +1,1 @@
+"""lumocap capture_node."""

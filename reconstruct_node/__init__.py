@@ -1,0 +1,1 @@
+"""lumocap reconstruct_node."""

@@ -1,0 +1,1 @@
+"""lumocap synth_node."""

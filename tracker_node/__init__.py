@@ -1,0 +1,1 @@
+"""lumocap tracker_node."""
