@@ -23,8 +23,10 @@ from .errors import DeviceError, InputError
 
 COMMAND_MODULES = (
     "common.commands",
+    "common.demo",
     "common.sim.cli",
     "capture_node.cli",
+    "reconstruct_node.calibration.cli",
     "reconstruct_node.cli",
     "tracker_node.cli",
     "synth_node.cli",
