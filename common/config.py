@@ -40,6 +40,8 @@ class StudioSection:
     rate_hz: float = 60.0
     #: where `lumocap record` keeps sessions by default
     sessions_dir: str = "sessions"
+    #: where `lumocap record` publishes its status/recorder heartbeat
+    recorder_publish: str = "tcp://127.0.0.1:5590"
 
 
 @dataclass(frozen=True)
@@ -195,6 +197,7 @@ def config_from_dict(doc: dict, source: str = "studio config") -> StudioConfig:
     studio = _section(StudioSection, doc.get("studio", {}), f"{source}: [studio]")
     if studio.rate_hz <= 0:
         raise InputError(f"{source}: [studio] rate_hz must be positive")
+    _check_endpoint(studio.recorder_publish, f"{source}: [studio]", "recorder_publish")
     cams_raw = doc.get("camera", [])
     if not isinstance(cams_raw, list):
         raise InputError(f"{source}: 'camera' must be an array of tables ([[camera]])")
