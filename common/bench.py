@@ -29,7 +29,7 @@ def available() -> list[str]:
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as e:
-            if e.name == mod:
+            if e.name and (mod == e.name or mod.startswith(e.name + ".")):
                 continue
             raise
         out.append(name)

@@ -63,8 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             mod = importlib.import_module(name)
         except ModuleNotFoundError as e:
-            if e.name == name:  # that package has no commands yet
-                continue
+            if e.name and (name == e.name or name.startswith(e.name + ".")):
+                continue  # that package (or its cli module) does not exist yet
             raise
         mod.register(sub)
     return parser
