@@ -4,7 +4,9 @@ Each package contributes its subcommands through ``register(subparsers)`` in
 its own ``cli`` module, listed in :data:`COMMAND_MODULES`.  ``register`` must
 stay cheap: handlers import numba/OpenCV-heavy modules lazily.
 
-A handler returns a JSON-able summary dict (or None).  When the command was
+A handler returns a JSON-able summary dict (or None); a summary carrying
+``"_exit": N`` makes the command exit with N after writing it (a command that
+ran to the end but whose result is a failure).  When the command was
 given ``--json FILE`` the summary is written there.  Exit status: 0 success,
 2 bad arguments or input (:class:`common.errors.InputError`, message names the
 file/field at fault), 1 internal failure.
@@ -87,11 +89,14 @@ def main(argv: list[str] | None = None) -> int:
         traceback.print_exc()
         print(f"lumocap {args.command}: internal error (see traceback above)", file=sys.stderr)
         return 1
+    status = 0
+    if isinstance(summary, dict):
+        status = int(summary.pop("_exit", 0))  # a command that ran but reports failure
     if getattr(args, "json", None) and summary is not None:
         write_json(args.json, summary)
     if isinstance(summary, int):
         return summary
-    return 0
+    return status
 
 
 if __name__ == "__main__":
