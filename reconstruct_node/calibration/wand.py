@@ -1,0 +1,915 @@
+"""Wand extrinsics: all camera poses from a two-bulb rod waved through the volume.
+
+The method of thesis appendix B.2.1, then past it:
+
+1. per camera and frame the two bulbs (frames with exactly two dots);
+   their order is made consistent across cameras frame by frame (a first
+   guess by "which end is higher in the image", then fixed epipolarly);
+2. for each camera pair with enough common frames: the normalized 8-point
+   essential matrix (Longuet-Higgins, eq. B.14-B.18, with Hartley's
+   conditioning), decomposition and cheirality, refinement over the 5
+   observable DOF (the thesis uses Horn's method; we minimise the robust
+   Sampson distance, the first-order geometric error of eq. B.19);
+3. every pair is put to metric scale by its own reconstruction of the rod,
+   so scales are consistent by construction (the thesis's "consistent
+   scales" step), and poses are chained along a maximum spanning tree of the
+   camera graph (a camera need not share frames with the reference camera);
+4. a joint sparse bundle adjustment of all camera poses (optionally f, c,
+   k1) and all wand positions, each wand a midpoint and a direction so that
+   the rod length is a hard constraint (which also fixes the global scale),
+   with a robust loss (``scipy.optimize.least_squares``, ``jac_sparsity``).
+   This replaces the thesis's alternating structure/pose iteration.
+
+Letters: C cameras, F frames, E = 2 wand ends, M observations.
+Coordinates: the reference camera's frame (``world = "camera:<id>"``), metres.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
+
+from common.camera import Camera, rodrigues, rotation_to_rvec
+from common.errors import InputError
+from reconstruct_node.triangulate import ray_residuals, triangulate_cameras
+
+log = logging.getLogger(__name__)
+
+#: fewest frames two cameras must both see the whole wand in to form a graph edge
+MIN_PAIR_FRAMES = 15
+#: fewest usable frames (whole wand seen by >= 2 cameras)
+MIN_FRAMES = 40
+#: RMS angle (deg) of the rod directions about their mean below which the wand "was never tilted"
+MIN_TILT_DEG = 2.0
+#: thickness of the point cloud (3rd / 1st principal std) below which it is "in one plane"
+MIN_THICKNESS = 0.03
+#: relative rod-length error beyond which a calibration is refused
+MAX_ROD_ERROR = 0.05
+
+
+class CalibrationError(InputError):
+    """The recording cannot give a calibration (the message says what to record)."""
+
+
+class CalibrationRefused(InputError):
+    """The calibration converged to something absurd and is not written."""
+
+
+# ---------------------------------------------------------------------------
+# two-view geometry
+# ---------------------------------------------------------------------------
+def skew(v: np.ndarray) -> np.ndarray:
+    """The wedge matrix (3, 3) of a 3-vector (thesis eq. B.12)."""
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _conditioning(x: np.ndarray) -> np.ndarray:
+    """Hartley's conditioning (3, 3): centroid to 0, mean distance sqrt(2)."""
+    c = x.mean(axis=0)
+    d = np.sqrt(((x - c) ** 2).sum(axis=1)).mean()
+    s = math.sqrt(2) / max(d, 1e-12)
+    return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1.0]])
+
+
+def essential_8point(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Essential matrix (3, 3) with ``x2h' E x1h = 0`` from N >= 8 correspondences.
+
+    Parameters
+    ----------
+    x1, x2 : (N, 2) ndarray
+        Undistorted normalized image coordinates in cameras 1 and 2.
+
+    Notes
+    -----
+    Longuet-Higgins' linear constraint (thesis eq. B.14-B.17) on conditioned
+    coordinates (Hartley 1997), solved by SVD; the result is projected onto
+    the essential manifold (singular values 1, 1, 0).
+    """
+    x1 = np.asarray(x1, float)
+    x2 = np.asarray(x2, float)
+    if x1.shape != x2.shape or x1.ndim != 2 or x1.shape[1] != 2:
+        raise ValueError(f"x1 and x2 must both be (N, 2), got {x1.shape} and {x2.shape}")
+    if len(x1) < 8:
+        raise ValueError(f"x1: need at least 8 correspondences, got {len(x1)}")
+    T1, T2 = _conditioning(x1), _conditioning(x2)
+    h1 = np.c_[x1, np.ones(len(x1))] @ T1.T
+    h2 = np.c_[x2, np.ones(len(x2))] @ T2.T
+    A = (h2[:, :, None] * h1[:, None, :]).reshape(len(x1), 9)
+    _, _, vt = np.linalg.svd(A, full_matrices=False)
+    F = vt[-1].reshape(3, 3)
+    E = T2.T @ F @ T1
+    U, _, Vt = np.linalg.svd(E)
+    return U @ np.diag([1.0, 1.0, 0.0]) @ Vt
+
+
+def triangulate_pair(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray):
+    """Depths of N correspondences under ``X2 = R X1 + t`` (midpoint of the two rays).
+
+    Returns
+    -------
+    X1 : (N, 3) ndarray
+        Points in camera 1's frame.
+    z1, z2 : (N,) ndarray
+        Depths along each camera's ray (negative = behind).
+    """
+    n = len(x1)
+    d1 = np.c_[x1, np.ones(n)]
+    d2 = np.c_[x2, np.ones(n)] @ R  # camera-2 rays in camera-1 frame (R.T d2)
+    c2 = -R.T @ t
+    # minimise |z1 d1 - (c2 + z2 d2)|^2 for (z1, z2)
+    a = (d1 * d1).sum(1)
+    b = (d1 * d2).sum(1)
+    c = (d2 * d2).sum(1)
+    r1 = d1 @ c2
+    r2 = d2 @ c2
+    det = a * c - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z1 = (c * r1 - b * r2) / det
+        z2 = (b * r1 - a * r2) / det
+    X1 = 0.5 * (z1[:, None] * d1 + c2 + z2[:, None] * d2)
+    return X1, z1, (X1 @ R.T + t)[:, 2]
+
+
+def decompose_essential(E: np.ndarray, x1: np.ndarray, x2: np.ndarray):
+    """The rotation and unit translation of E in front of both cameras (cheirality).
+
+    Thesis eq. B.18: of the four (R, t) factorizations, the one that puts the
+    most points at positive depth in both cameras.
+
+    Returns
+    -------
+    R : (3, 3) ndarray
+    t : (3,) ndarray, unit norm
+    n_front : int
+        Points in front of both cameras.
+    """
+    U, _, Vt = np.linalg.svd(E)
+    if np.linalg.det(U) < 0:
+        U = -U
+    if np.linalg.det(Vt) < 0:
+        Vt = -Vt
+    W = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    best = None
+    for R in (U @ W @ Vt, U @ W.T @ Vt):
+        for t in (U[:, 2], -U[:, 2]):
+            _, z1, z2 = triangulate_pair(R, t, x1, x2)
+            n = int(np.sum((z1 > 0) & (z2 > 0)))
+            if best is None or n > best[2]:
+                best = (R, t.copy(), n)
+    return best
+
+
+def sampson_distance(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Signed first-order geometric epipolar error (N,) in normalized units."""
+    h1 = np.c_[x1, np.ones(len(x1))]
+    h2 = np.c_[x2, np.ones(len(x2))]
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    num = (h2 * Ex1).sum(1)
+    den = np.sqrt(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2)
+    return num / np.maximum(den, 1e-15)
+
+
+def refine_pose_5dof(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray,
+                     scale: float = 1e-3):
+    """Refine (R, unit t) over the 5 observable DOF, minimising the robust Sampson error.
+
+    The role of Horn's method in the thesis (eq. B.19-B.21): rotation vector
+    (3) and a 2-D tangent update of the translation direction.  ``scale`` is
+    the robust loss's soft threshold in normalized units (~1 px / f).
+    """
+    t = t / np.linalg.norm(t)
+    # tangent basis of the unit sphere at t
+    a = np.eye(3)[np.argmin(np.abs(t))]
+    e1 = np.cross(t, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(t, e1)
+    r0 = rotation_to_rvec(R)
+
+    def unpack(p):
+        tt = t + p[3] * e1 + p[4] * e2
+        return rodrigues(p[:3]), tt / np.linalg.norm(tt)
+
+    def fun(p):
+        Rp, tp = unpack(p)
+        return sampson_distance(skew(tp) @ Rp, x1, x2)
+
+    p0 = np.r_[r0, 0.0, 0.0]
+    sol = least_squares(fun, p0, loss="soft_l1", f_scale=scale, method="trf", x_scale=1.0)
+    return unpack(sol.x)
+
+
+def relative_pose(x1: np.ndarray, x2: np.ndarray, scale: float = 1e-3,
+                  rng: np.random.Generator | None = None, iterations: int = 200):
+    """Robust relative pose (R, unit t) of camera 2 w.r.t. camera 1 from correspondences.
+
+    RANSAC over minimal 8-point samples (inliers by Sampson distance <
+    4 ``scale``), then the 8-point fit on the inliers, decomposition with
+    cheirality, and the 5-DOF refinement.
+
+    Returns
+    -------
+    R, t, inliers : (3, 3), (3,), (N,) bool
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    n = len(x1)
+    thr = 4.0 * scale
+    best_in = None
+    if n > 16:
+        for _ in range(iterations):
+            idx = rng.choice(n, 8, replace=False)
+            try:
+                E = essential_8point(x1[idx], x2[idx])
+            except np.linalg.LinAlgError:
+                continue
+            inl = np.abs(sampson_distance(E, x1, x2)) < thr
+            if best_in is None or inl.sum() > best_in.sum():
+                best_in = inl
+                if inl.mean() > 0.95:
+                    break
+    if best_in is None or best_in.sum() < 8:
+        best_in = np.ones(n, bool)
+    E = essential_8point(x1[best_in], x2[best_in])
+    inl = np.abs(sampson_distance(E, x1, x2)) < thr
+    if inl.sum() >= 8:
+        E = essential_8point(x1[inl], x2[inl])
+    R, t, _ = decompose_essential(E, x1[inl], x2[inl])
+    R, t = refine_pose_5dof(R, t, x1[inl], x2[inl], scale)
+    inl = np.abs(sampson_distance(skew(t) @ R, x1, x2)) < thr
+    return R, t, inl
+
+
+# ---------------------------------------------------------------------------
+# observations
+# ---------------------------------------------------------------------------
+def wand_observations(dots_per_frame: list[list[np.ndarray | None]]) -> np.ndarray:
+    """Two-bulb observations (C, F, 2, 2) from per-camera dot lists; NaN when not exactly 2 dots.
+
+    Parameters
+    ----------
+    dots_per_frame : list over C of list over F of (K, 2+) arrays or None
+        Dots of each camera in each (aligned) frame, pixels.
+    """
+    C = len(dots_per_frame)
+    F = max((len(d) for d in dots_per_frame), default=0)
+    uv = np.full((C, F, 2, 2), np.nan)
+    for c, frames in enumerate(dots_per_frame):
+        for f, d in enumerate(frames):
+            if d is not None and len(d) == 2:
+                uv[c, f] = np.asarray(d, float)[:, :2]
+    return uv
+
+
+def order_by_height(uv_px: np.ndarray) -> np.ndarray:
+    """(C, F, 2, 2) with, in each camera and frame, the end higher in the image (smaller v) first.
+
+    The thesis's rule (the rod was held vertical); :func:`calibrate_wand`
+    then fixes the order epipolarly wherever it disagrees between cameras.
+    """
+    uv = np.array(uv_px, float)
+    swap = uv[..., 1, 1] < uv[..., 0, 1]
+    uv[swap] = uv[swap][:, ::-1]
+    return uv
+
+
+def camera_groups(pair_counts: np.ndarray, ids: list[str], min_frames: int = MIN_PAIR_FRAMES):
+    """Connected groups of camera ids under edges with >= ``min_frames`` common frames."""
+    C = len(ids)
+    comp = list(range(C))
+
+    def find(i):
+        while comp[i] != i:
+            comp[i] = comp[comp[i]]
+            i = comp[i]
+        return i
+
+    for i in range(C):
+        for j in range(i + 1, C):
+            if pair_counts[i, j] >= min_frames:
+                comp[find(i)] = find(j)
+    groups: dict[int, list[str]] = {}
+    for i in range(C):
+        groups.setdefault(find(i), []).append(ids[i])
+    return sorted(groups.values(), key=lambda g: ids.index(g[0]))
+
+
+# ---------------------------------------------------------------------------
+# bundle adjustment
+# ---------------------------------------------------------------------------
+def _rodrigues_many(rv: np.ndarray) -> np.ndarray:
+    """Rotation matrices (C, 3, 3) of rotation vectors (C, 3)."""
+    th = np.linalg.norm(rv, axis=1)
+    safe = np.where(th < 1e-12, 1.0, th)
+    k = rv / safe[:, None]
+    K = np.zeros((len(rv), 3, 3))
+    K[:, 0, 1], K[:, 0, 2] = -k[:, 2], k[:, 1]
+    K[:, 1, 0], K[:, 1, 2] = k[:, 2], -k[:, 0]
+    K[:, 2, 0], K[:, 2, 1] = -k[:, 1], k[:, 0]
+    s = np.sin(th)[:, None, None]
+    c = (1 - np.cos(th))[:, None, None]
+    R = np.eye(3) + s * K + c * (K @ K)
+    small = th < 1e-12
+    if small.any():
+        v = rv[small]
+        Ks = np.zeros((small.sum(), 3, 3))
+        Ks[:, 0, 1], Ks[:, 0, 2] = -v[:, 2], v[:, 1]
+        Ks[:, 1, 0], Ks[:, 1, 2] = v[:, 2], -v[:, 0]
+        Ks[:, 2, 0], Ks[:, 2, 1] = -v[:, 1], v[:, 0]
+        R[small] = np.eye(3) + Ks
+    return R
+
+
+def _tangent_basis(d: np.ndarray):
+    """Two unit vectors (F, 3) orthogonal to each unit direction d (F, 3) and to each other."""
+    a = np.zeros_like(d)
+    a[np.arange(len(d)), np.argmin(np.abs(d), axis=1)] = 1.0
+    e1 = np.cross(d, a)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(d, e1)
+    return e1, e2
+
+
+@dataclass
+class _Problem:
+    intr: np.ndarray        # (C, 9) fx fy cx cy k1 k2 p1 p2 k3
+    ref: int                # reference camera (pose fixed at identity)
+    cam: np.ndarray         # (M,) camera index per observation
+    frm: np.ndarray         # (M,) frame-slot index per observation
+    end: np.ndarray         # (M,) 0 or 1
+    uv: np.ndarray          # (M, 2) observed distorted pixels
+    rod: float
+    d0: np.ndarray          # (F', 3) reference directions
+    e1: np.ndarray
+    e2: np.ndarray
+    refine_intr: bool
+    free_cams: np.ndarray   # camera indices with free poses
+
+    @property
+    def n_cam_par(self) -> int:
+        return 6 * len(self.free_cams) + (4 * len(self.intr) if self.refine_intr else 0)
+
+
+def _unpack(prob: _Problem, p: np.ndarray, rv0: np.ndarray, tv0: np.ndarray):
+    C = len(prob.intr)
+    rv, tv = rv0.copy(), tv0.copy()
+    k = 6 * len(prob.free_cams)
+    blk = p[:k].reshape(-1, 6)
+    rv[prob.free_cams] = blk[:, :3]
+    tv[prob.free_cams] = blk[:, 3:]
+    intr = prob.intr.copy()
+    if prob.refine_intr:
+        q = p[k:k + 4 * C].reshape(C, 4)
+        intr[:, 0] *= 1 + q[:, 0]
+        intr[:, 1] *= 1 + q[:, 0]
+        intr[:, 2] += q[:, 1]
+        intr[:, 3] += q[:, 2]
+        intr[:, 4] += q[:, 3]
+        k += 4 * C
+    w = p[k:].reshape(-1, 5)
+    mid = w[:, :3]
+    d = prob.d0 + w[:, 3:4] * prob.e1 + w[:, 4:5] * prob.e2
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return rv, tv, intr, mid, d
+
+
+def _ends(mid: np.ndarray, d: np.ndarray, rod: float) -> np.ndarray:
+    """Wand end points (F, 2, 3): end 0 = mid - d L/2, end 1 = mid + d L/2."""
+    h = 0.5 * rod * d
+    return np.stack([mid - h, mid + h], axis=1)
+
+
+def _project_obs(intr, rv, tv, cam, X):
+    R = _rodrigues_many(rv)
+    Xc = np.einsum("mij,mj->mi", R[cam], X) + tv[cam]
+    z = Xc[:, 2]
+    z = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    x, y = Xc[:, 0] / z, Xc[:, 1] / z
+    I = intr[cam]
+    k1, k2, p1, p2, k3 = I[:, 4], I[:, 5], I[:, 6], I[:, 7], I[:, 8]
+    r2 = x * x + y * y
+    rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([I[:, 0] * xd + I[:, 2], I[:, 1] * yd + I[:, 3]], axis=1)
+
+
+def _residuals(p, prob: _Problem, rv0, tv0):
+    rv, tv, intr, mid, d = _unpack(prob, p, rv0, tv0)
+    X = _ends(mid, d, prob.rod)[prob.frm, prob.end]
+    return (_project_obs(intr, rv, tv, prob.cam, X) - prob.uv).ravel()
+
+
+def _sparsity(prob: _Problem, n_slots: int):
+    M = len(prob.cam)
+    C = len(prob.intr)
+    rows, cols = [], []
+    obs_rows = np.stack([2 * np.arange(M), 2 * np.arange(M) + 1], axis=1)  # (M, 2)
+    slot = -np.ones(C, int)
+    slot[prob.free_cams] = np.arange(len(prob.free_cams))
+    s = slot[prob.cam]
+    free = s >= 0
+    for k in range(6):
+        for r in range(2):
+            rows.append(obs_rows[free, r])
+            cols.append(6 * s[free] + k)
+    off = 6 * len(prob.free_cams)
+    if prob.refine_intr:
+        for k in range(4):
+            for r in range(2):
+                rows.append(obs_rows[:, r])
+                cols.append(off + 4 * prob.cam + k)
+        off += 4 * C
+    for k in range(5):
+        for r in range(2):
+            rows.append(obs_rows[:, r])
+            cols.append(off + 5 * prob.frm + k)
+    rows = np.concatenate(rows)
+    cols = np.concatenate(cols)
+    return coo_matrix((np.ones(len(rows), np.int8), (rows, cols)),
+                      shape=(2 * M, off + 5 * n_slots)).tocsr()
+
+
+# ---------------------------------------------------------------------------
+# the whole calibration
+# ---------------------------------------------------------------------------
+@dataclass
+class WandResult:
+    """A wand calibration and the figures measured on it.
+
+    Attributes
+    ----------
+    cameras : list of Camera
+        With extrinsics in the reference camera's frame (metres).
+    world : str
+        ``"camera:<reference id>"``.
+    frames : (F',) ndarray of int
+        Frame indices used (whole wand seen by >= 2 cameras).
+    ends_m : (F', 2, 3) ndarray
+        Bundle-adjusted wand end points.
+    quality : dict
+        Summary figures (see :func:`wand_quality`).
+    per_camera : dict
+        camera id -> figures (observations, reprojection RMS, coverage).
+    warnings : list of str
+    """
+
+    cameras: list
+    world: str
+    frames: np.ndarray
+    ends_m: np.ndarray
+    quality: dict
+    per_camera: dict
+    warnings: list = field(default_factory=list)
+    pairs: list = field(default_factory=list)
+    uv_px: np.ndarray | None = None
+
+
+def _intr_array(cameras: list[Camera]) -> np.ndarray:
+    return np.array([[c.fx, c.fy, c.cx, c.cy, c.dist[0], c.dist[1], c.dist[2], c.dist[3],
+                      c.dist[4]] for c in cameras], float)
+
+
+def _undistort_all(cameras, uv):
+    """Normalized coords (C, F, 2, 2) of distorted pixels (C, F, 2, 2); NaN kept."""
+    xy = np.full_like(uv, np.nan)
+    for c, cam in enumerate(cameras):
+        flat = uv[c].reshape(-1, 2)
+        ok = np.isfinite(flat).all(1)
+        out = np.full_like(flat, np.nan)
+        if ok.any():
+            out[ok] = cam.undistort(flat[ok])
+        xy[c] = out.reshape(uv[c].shape)
+    return xy
+
+
+def _fix_order(xy: np.ndarray, uv: np.ndarray, Rs, ts, seen) -> int:
+    """Make end order consistent across cameras in each frame; returns swaps made.
+
+    For each frame the anchor is the lowest-index camera seeing the wand; each
+    other camera's pair of dots is swapped when that lowers the Sampson
+    error with the anchor under the current poses.
+    """
+    C, F = seen.shape
+    anchor = np.where(seen.any(0), np.argmax(seen, axis=0), -1)
+    swaps = 0
+    for a in range(C):
+        fa = anchor == a
+        for c in range(C):
+            if c == a:
+                continue
+            m = fa & seen[c]
+            if not m.any():
+                continue
+            R = Rs[c] @ Rs[a].T
+            t = ts[c] - R @ ts[a]
+            E = skew(t) @ R
+            A0, A1 = xy[a, m, 0], xy[a, m, 1]
+            B0, B1 = xy[c, m, 0], xy[c, m, 1]
+            keep = sampson_distance(E, A0, B0) ** 2 + sampson_distance(E, A1, B1) ** 2
+            swap = sampson_distance(E, A0, B1) ** 2 + sampson_distance(E, A1, B0) ** 2
+            s = swap < keep
+            if s.any():
+                idx = np.flatnonzero(m)[s]
+                xy[c, idx] = xy[c, idx, ::-1]
+                uv[c, idx] = uv[c, idx, ::-1]
+                swaps += int(s.sum())
+    return swaps
+
+
+def _triangulate_frames(Rs, ts, xy, seen):
+    """Least-squares ray intersection of both ends in every frame: (F, 2, 3), NaN if < 2 cams.
+
+    Uses the lead's :func:`reconstruct_node.triangulate.triangulate_nview`.
+    """
+    from reconstruct_node.triangulate import triangulate_nview
+
+    C, F = seen.shape
+    P = np.stack([np.hstack([Rs[c], ts[c][:, None]]) for c in range(C)])
+    out = np.full((F, 2, 3), np.nan)
+    pts = xy.reshape(C, F * 2, 2)
+    mask = np.repeat(seen, 2, axis=1)
+    X = triangulate_nview(P, np.where(mask[..., None], pts, 0.0), mask)
+    good = mask.sum(0) >= 2
+    out.reshape(F * 2, 3)[good] = np.asarray(X)[good]
+    return out
+
+
+def _triangulate_centred(cameras: list[Camera], uv_px: np.ndarray) -> np.ndarray:
+    """:func:`triangulate_cameras` in a frame centred on the points (N, 3), result in the cameras' frame.
+
+    The homogeneous (DLT) triangulation is not invariant to the choice of
+    world origin: with the origin at a camera centre (``camera:<id>``) the
+    rod-length std on the default rig grows from 0.59 to 0.73 mm.  Shifting
+    the origin to the points' centroid (Hartley's conditioning) makes the
+    figures independent of the frame the calibration is expressed in.
+    """
+    X = triangulate_cameras(cameras, uv_px)
+    ok = np.isfinite(X).all(1)
+    if not ok.any():
+        return X
+    o = np.median(X[ok], axis=0)
+    shifted = [c.with_extrinsics(c.rvec, c.tvec + c.R @ o) for c in cameras]
+    return triangulate_cameras(shifted, uv_px) + o
+
+
+def wand_figures(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float) -> dict:
+    """The thesis's figures of a calibration on wand observations uv (C, F, 2, 2).
+
+    Each bulb is triangulated on its own from every camera seeing it (as the
+    live reconstruction will): 'global' = rod length mean/std over frames
+    where both bulbs were reconstructed, 'local' = RMS perpendicular distance
+    of the rays to their point (3-D ray residual).
+
+    Returns
+    -------
+    dict with ``rod_mean_m``, ``rod_std_m``, ``rod_rms_error_m``,
+    ``ray_residual_rms_m``, ``frames``, and arrays ``rod_m`` (F,),
+    ``mid_m`` (F, 3), ``X_m`` (F, 2, 3), ``ray_m`` (C, F, 2).
+    """
+    C, F = uv_px.shape[:2]
+    seen = np.isfinite(uv_px).all(axis=(2, 3))
+    uv = np.where(seen[..., None, None], uv_px, np.nan)
+    X = _triangulate_centred(cameras, uv.reshape(C, F * 2, 2)).reshape(F, 2, 3)
+    X[np.isfinite(X).all(-1).sum(-1) < 2] = np.nan  # both bulbs or neither
+    rod = np.linalg.norm(X[:, 1] - X[:, 0], axis=1)
+    ray = ray_residuals(cameras, uv.reshape(C, F * 2, 2), X.reshape(F * 2, 3)).reshape(C, F, 2)
+    ok = np.isfinite(rod)
+    rr = ray[np.isfinite(ray)]
+    return {
+        "frames": int(ok.sum()),
+        "rod_mean_m": float(np.mean(rod[ok])) if ok.any() else math.nan,
+        "rod_std_m": float(np.std(rod[ok])) if ok.any() else math.nan,
+        "rod_rms_error_m": float(np.sqrt(np.mean((rod[ok] - rod_length_m) ** 2))) if ok.any() else math.nan,
+        "ray_residual_rms_m": float(np.sqrt(np.mean(rr ** 2))) if rr.size else math.nan,
+        "rod_m": rod, "mid_m": X.mean(axis=1), "X_m": X, "ray_m": ray,
+    }
+
+
+def coverage_fraction(uv_px: np.ndarray, width: int, height: int, grid=(8, 6)) -> float:
+    """Fraction of a ``grid`` of image cells holding at least one observation of uv (N, 2)."""
+    uv = uv_px[np.isfinite(uv_px).all(1)]
+    if not len(uv):
+        return 0.0
+    gx = np.clip((uv[:, 0] + 0.5) / width * grid[0], 0, grid[0] - 1).astype(int)
+    gy = np.clip((uv[:, 1] + 0.5) / height * grid[1], 0, grid[1] - 1).astype(int)
+    return len(set(zip(gx.tolist(), gy.tolist()))) / (grid[0] * grid[1])
+
+
+def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float, *,
+                   refine_intrinsics: bool = False, reference: int = 0,
+                   progress: Callable[[str], None] | None = None,
+                   max_frames: int | None = None,
+                   rng: np.random.Generator | None = None) -> WandResult:
+    """Extrinsics of all cameras from wand observations.
+
+    Parameters
+    ----------
+    cameras : list of C Camera
+        Intrinsics (extrinsics, if any, are ignored).
+    uv_px : (C, F, 2, 2) ndarray
+        Per camera and frame the two bulbs' distorted pixels, NaN where the
+        camera did not see exactly two dots; frames aligned across cameras.
+        End order need not be consistent (it is fixed here).
+    rod_length_m : float
+        Distance between the bulb centres.
+    refine_intrinsics : bool
+        Also refine f (fx, fy together), c and k1 of every camera.
+    reference : int
+        Index of the camera whose frame is the world (``camera:<id>``).
+    progress : callable, optional
+        Called with a short text at each stage (the CLI prints it to stderr).
+    max_frames : int, optional
+        Subsample the usable frames evenly to at most this many for the
+        bundle adjustment (all frames are still used for the figures).
+
+    Returns
+    -------
+    WandResult
+
+    Raises
+    ------
+    CalibrationError
+        Too few frames, cameras whose views do not connect (naming the
+        groups), a wand never tilted or moved in one plane only.
+    CalibrationRefused
+        A result that is absurd (cameras collapsed, rod length off > 5 %).
+    """
+    say = progress or (lambda s: None)
+    t_start = time.perf_counter()
+    uv_px = np.asarray(uv_px, float)
+    if uv_px.ndim != 4 or uv_px.shape[2:] != (2, 2):
+        raise ValueError(f"uv_px must be (C, F, 2, 2), got {uv_px.shape}")
+    C, F = uv_px.shape[:2]
+    if len(cameras) != C:
+        raise ValueError(f"cameras: {len(cameras)} cameras for {C} rows of uv_px")
+    if not (rod_length_m > 0 and math.isfinite(rod_length_m)):
+        raise ValueError(f"rod_length_m must be positive, got {rod_length_m}")
+    if C < 2:
+        raise CalibrationError("wand calibration needs at least 2 cameras")
+    ids = [c.id for c in cameras]
+    rng = np.random.default_rng(0) if rng is None else rng
+
+    uv = order_by_height(uv_px)
+    seen = np.isfinite(uv).all(axis=(2, 3))
+    for c in range(C):
+        # coincident dots carry no order and no geometry
+        bad = seen[c] & (np.linalg.norm(uv[c, :, 0] - uv[c, :, 1], axis=1) < 1.0)
+        seen[c, bad] = False
+    uv[~seen] = np.nan
+    usable = seen.sum(0) >= 2
+    n_usable = int(usable.sum())
+    if n_usable < MIN_FRAMES:
+        raise CalibrationError(
+            f"only {n_usable} frames show the whole wand (exactly two dots) in two or more cameras; "
+            f"need at least {MIN_FRAMES}: record again, waving the wand slowly through the whole "
+            f"volume for about a minute, both bulbs visible to several cameras at once")
+    xy = _undistort_all(cameras, uv)
+    f_mean = float(np.mean([0.5 * (c.fx + c.fy) for c in cameras]))
+    scale = 1.0 / f_mean
+
+    # -- pairwise relative poses ------------------------------------------
+    counts = np.zeros((C, C), int)
+    for i in range(C):
+        for j in range(C):
+            counts[i, j] = int(np.sum(seen[i] & seen[j])) if i != j else 0
+    groups = camera_groups(counts, ids)
+    never = [ids[c] for c in range(C) if not seen[c].any()]
+    if len(groups) > 1:
+        desc = " | ".join("{" + ", ".join(g) + "}" for g in groups)
+        extra = f" (cameras that never saw the whole wand: {', '.join(never)})" if never else ""
+        raise CalibrationError(
+            f"the cameras' wand views do not connect: the groups {desc} never saw the wand together "
+            f"(fewer than {MIN_PAIR_FRAMES} common frames){extra}; record a pass where the wand is "
+            f"seen by cameras of both groups at the same time")
+    say(f"wand: {n_usable} usable frames, {C} cameras; pairwise essential matrices")
+    pairs = {}
+    for i in range(C):
+        for j in range(i + 1, C):
+            m = seen[i] & seen[j]
+            if m.sum() < MIN_PAIR_FRAMES:
+                continue
+            x1 = xy[i, m].reshape(-1, 2)
+            x2 = xy[j, m].reshape(-1, 2)
+            R, t, inl = relative_pose(x1, x2, scale, rng)
+            # scale by the rod: each frame's two ends triangulated in this pair
+            X1, z1, z2 = triangulate_pair(R, t, x1, x2)
+            X1 = X1.reshape(-1, 2, 3)
+            ok = inl.reshape(-1, 2).all(1) & (z1.reshape(-1, 2) > 0).all(1) & (z2.reshape(-1, 2) > 0).all(1)
+            if ok.sum() < MIN_PAIR_FRAMES // 2:
+                continue
+            L = np.linalg.norm(X1[ok, 1] - X1[ok, 0], axis=1)
+            s = rod_length_m / float(np.median(L))
+            pairs[(i, j)] = dict(R=R, t=t * s, n=int(m.sum()), inliers=float(inl.mean()),
+                                 rod_rel_std=float(np.std(L) / np.median(L)))
+    # -- chain along a maximum spanning tree from the reference -------------
+    Rs = [None] * C
+    ts = [None] * C
+    Rs[reference], ts[reference] = np.eye(3), np.zeros(3)
+    done = {reference}
+    while len(done) < C:
+        best = None
+        for (i, j), pr in pairs.items():
+            if (i in done) != (j in done):
+                w = pr["n"] * pr["inliers"]
+                if best is None or w > best[0]:
+                    best = (w, i, j)
+        if best is None:
+            left = [ids[c] for c in range(C) if c not in done]
+            raise CalibrationError(
+                f"cameras {left} could not be related to camera {ids[reference]}: their common "
+                f"views with the others gave no consistent geometry; record more frames where they "
+                f"see the wand together with other cameras")
+        _, i, j = best
+        pr = pairs[(i, j)]
+        if i in done:   # x_j = R x_i + t
+            Rs[j] = pr["R"] @ Rs[i]
+            ts[j] = pr["R"] @ ts[i] + pr["t"]
+            done.add(j)
+        else:           # x_i = R' (x_j - t)
+            Rinv = pr["R"].T
+            Rs[i] = Rinv @ Rs[j]
+            ts[i] = Rinv @ (ts[j] - pr["t"])
+            done.add(i)
+    Rs = np.stack(Rs)
+    ts = np.stack(ts)
+
+    # -- end order consistent across cameras ------------------------------
+    swaps = _fix_order(xy, uv, Rs, ts, seen)
+    say(f"wand: initial poses chained; {swaps} end-order swaps fixed")
+
+    # -- initial structure -------------------------------------------------
+    X = _triangulate_frames(Rs, ts, xy, seen)
+    frames = np.flatnonzero(usable & np.isfinite(X).all(axis=(1, 2)))
+    # points behind cameras mean a bad initial pose for that frame: drop those frames
+    frames_all = frames
+    if max_frames is not None and len(frames) > max_frames:
+        frames = frames[np.linspace(0, len(frames) - 1, max_frames).round().astype(int)]
+    Xf = X[frames]
+    mid0 = Xf.mean(axis=1)
+    d0 = Xf[:, 1] - Xf[:, 0]
+    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
+    _check_degenerate(Xf, d0)
+
+    # -- sparse bundle adjustment ------------------------------------------
+    sub = seen[:, frames]
+    cam_i, slot_i = np.nonzero(sub)
+    M2 = len(cam_i)
+    cam = np.repeat(cam_i, 2)
+    frm = np.repeat(slot_i, 2)
+    end = np.tile([0, 1], M2)
+    uvo = uv[cam_i, frames[slot_i]].reshape(-1, 2)
+    e1, e2 = _tangent_basis(d0)
+    free = np.array([c for c in range(C) if c != reference], int)
+    prob = _Problem(_intr_array(cameras), reference, cam, frm, end, uvo, float(rod_length_m),
+                    d0, e1, e2, False, free)
+    rv0 = np.stack([rotation_to_rvec(R) for R in Rs])
+    tv0 = ts.copy()
+    p0 = np.concatenate([np.c_[rv0[free], tv0[free]].ravel(),
+                         np.c_[mid0, np.zeros((len(frames), 2))].ravel()])
+    say(f"wand: bundle adjustment of {C} cameras and {len(frames)} wand positions "
+        f"({len(cam)} observations)")
+    t0 = time.perf_counter()
+    sol = least_squares(_residuals, p0, jac_sparsity=_sparsity(prob, len(frames)),
+                        args=(prob, rv0, tv0), loss="huber", f_scale=1.0, method="trf",
+                        x_scale="jac", max_nfev=60, xtol=1e-10, ftol=1e-10)
+    rv, tv, _, mid, d = _unpack(prob, sol.x, rv0, tv0)
+    # end order by consensus of all cameras: swap where the other order reprojects better
+    X = _ends(mid, d, prob.rod)
+    pr0 = _project_obs(prob.intr, rv, tv, cam_i, X[slot_i, 0])
+    pr1 = _project_obs(prob.intr, rv, tv, cam_i, X[slot_i, 1])
+    o = uvo.reshape(-1, 2, 2)
+    keep = ((pr0 - o[:, 0]) ** 2).sum(1) + ((pr1 - o[:, 1]) ** 2).sum(1)
+    swp = ((pr0 - o[:, 1]) ** 2).sum(1) + ((pr1 - o[:, 0]) ** 2).sum(1)
+    s = swp < keep
+    if s.any():
+        o[s] = o[s, ::-1]
+        fi = frames[slot_i[s]]
+        uv[cam_i[s], fi] = uv[cam_i[s], fi, ::-1]
+        swaps += int(s.sum())
+    uvo = o.reshape(-1, 2)
+    res = np.concatenate([pr0 - o[:, 0], pr1 - o[:, 1]], axis=1).reshape(-1, 2)
+    err = np.linalg.norm(res, axis=1)
+    sigma = 1.4826 * np.median(err) / 1.1774  # Rayleigh median -> per-axis sigma
+    inlier = err < max(6.0 * sigma, 1.0)
+    say(f"wand: pass 1 rms {np.sqrt(np.mean(err ** 2)):.3f} px, {int((~inlier).sum())} outlier "
+        f"observations, {time.perf_counter() - t0:.1f} s")
+    # second pass: inliers only, plain least squares (optimal for Gaussian dot noise)
+    keep_obs = inlier
+    prob2 = _Problem(prob.intr, reference, cam[keep_obs], frm[keep_obs], end[keep_obs],
+                     uvo[keep_obs], prob.rod, d, *_tangent_basis(d), refine_intrinsics, free)
+    p1 = [np.c_[rv[free], tv[free]].ravel()]
+    if refine_intrinsics:
+        p1.append(np.zeros(4 * C))
+    p1.append(np.c_[mid, np.zeros((len(frames), 2))].ravel())
+    p1 = np.concatenate(p1)
+    t0 = time.perf_counter()
+    sol2 = least_squares(_residuals, p1, jac_sparsity=_sparsity(prob2, len(frames)),
+                         args=(prob2, rv, tv), loss="linear", method="trf", x_scale="jac",
+                         max_nfev=40, xtol=1e-12, ftol=1e-12)
+    rv, tv, intr, mid, d = _unpack(prob2, sol2.x, rv, tv)
+    err2 = np.linalg.norm(sol2.fun.reshape(-1, 2), axis=1)
+    log.debug("BA pass 2: %s nfev=%d cost=%.6g", sol2.message, sol2.nfev, sol2.cost)
+    say(f"wand: pass 2 rms {np.sqrt(np.mean(err2 ** 2)):.3f} px, {time.perf_counter() - t0:.1f} s")
+
+    out_cams = []
+    for c, cam0 in enumerate(cameras):
+        I = intr[c]
+        out_cams.append(Camera(cam0.id, cam0.width, cam0.height, float(I[0]), float(I[1]),
+                               float(I[2]), float(I[3]), I[4:9].copy(), rv[c].copy(), tv[c].copy()))
+    ends = _ends(mid, d, prob.rod)
+
+    # -- figures -----------------------------------------------------------
+    uv_fig = uv.copy()
+    bad = ~keep_obs.reshape(-1, 2).all(1)
+    uv_fig[cam_i[bad], frames[slot_i[bad]]] = np.nan
+    fig = wand_figures(out_cams, uv_fig, rod_length_m)
+    per_cam = {}
+    warnings = []
+    n_obs = seen.sum(1)
+    for c, cc in enumerate(out_cams):
+        mk = prob2.cam == c
+        e = err2[mk]
+        cov = coverage_fraction(uv[c].reshape(-1, 2), cc.width, cc.height)
+        per_cam[cc.id] = {
+            "wand_frames": int(n_obs[c]),
+            "reprojection_rms_px": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
+            "outliers": int(np.sum((cam == c) & ~keep_obs)),
+            "coverage": cov,
+            "ray_residual_rms_m": float(np.sqrt(np.nanmean(fig["ray_m"][c] ** 2)))
+            if np.isfinite(fig["ray_m"][c]).any() else math.nan,
+        }
+        reasons = []
+        if n_obs[c] < 0.2 * n_obs.max():
+            reasons.append(f"saw the whole wand in only {n_obs[c]} frames")
+        if cov < 0.3:
+            reasons.append(f"wand seen over only {cov:.0%} of its image")
+        if reasons:
+            warnings.append(f"camera {cc.id} is poorly constrained: {'; '.join(reasons)} — wave the "
+                            f"wand where it looks, all over its image")
+    quality = {
+        "rod_length_m": float(rod_length_m),
+        "frames_usable": n_usable,
+        "frames_adjusted": int(len(frames)),
+        "observations": int(len(cam)),
+        "outlier_observations": int((~keep_obs).sum()),
+        "end_order_swaps": swaps,
+        "reprojection_rms_px": float(np.sqrt(np.mean(err2 ** 2))),
+        "rod_mean_m": fig["rod_mean_m"], "rod_std_m": fig["rod_std_m"],
+        "rod_rms_error_m": fig["rod_rms_error_m"],
+        "ray_residual_rms_m": fig["ray_residual_rms_m"],
+        "refined_intrinsics": bool(refine_intrinsics),
+        "seconds": time.perf_counter() - t_start,
+    }
+    _check_absurd(out_cams, quality, rod_length_m)
+    say(f"wand: done in {quality['seconds']:.1f} s: rod {fig['rod_mean_m'] * 1e3:.2f} ± "
+        f"{fig['rod_std_m'] * 1e3:.2f} mm, ray residual {fig['ray_residual_rms_m'] * 1e3:.3f} mm")
+    pair_list = [{"cameras": [ids[i], ids[j]], "common_frames": pr["n"],
+                  "inlier_fraction": pr["inliers"], "rod_rel_std": pr["rod_rel_std"]}
+                 for (i, j), pr in pairs.items()]
+    return WandResult(out_cams, f"camera:{ids[reference]}", frames_all, ends, quality, per_cam,
+                      warnings, pair_list, uv)
+
+
+def _check_degenerate(X: np.ndarray, d: np.ndarray) -> None:
+    """Raise CalibrationError for a wand never tilted or moved in one plane."""
+    S = (d[:, :, None] * d[:, None, :]).mean(0)
+    w, V = np.linalg.eigh(S)
+    axis = V[:, -1]
+    ang = np.degrees(np.arccos(np.clip(np.abs(d @ axis), 0, 1)))
+    rms = float(np.sqrt(np.mean(ang ** 2)))
+    if rms < MIN_TILT_DEG:
+        raise CalibrationError(
+            f"the wand was never tilted (its direction varies by only {rms:.1f}° rms): record "
+            f"again, tilting the wand in different directions (±30° or more) as you wave it")
+    P = X.reshape(-1, 3)
+    P = P - P.mean(0)
+    s = np.linalg.svd(P, compute_uv=False) / math.sqrt(len(P))
+    if s[2] < MIN_THICKNESS * s[0]:
+        raise CalibrationError(
+            f"all wand positions lie in one plane (thickness {s[2] / s[0]:.1%} of its extent): "
+            f"record again, moving the wand up and down and towards/away from the cameras too")
+
+
+def _check_absurd(cams: list[Camera], q: dict, rod: float) -> None:
+    C = np.stack([c.center_m for c in cams])
+    dd = np.linalg.norm(C[:, None] - C[None], axis=2)
+    iu = np.triu_indices(len(C), 1)
+    if dd[iu].min() < 0.1 * rod:
+        raise CalibrationRefused(
+            f"refusing the calibration: camera centres collapsed (closest pair "
+            f"{dd[iu].min() * 1e3:.1f} mm apart for a {rod:.3f} m rod)")
+    err = abs(q["rod_mean_m"] - rod) / rod if math.isfinite(q["rod_mean_m"]) else math.inf
+    if err > MAX_ROD_ERROR:
+        raise CalibrationRefused(
+            f"refusing the calibration: the reconstructed rod is {q['rod_mean_m'] * 1e3:.1f} mm "
+            f"long for {rod * 1e3:.1f} mm given ({err:.1%} off, limit {MAX_ROD_ERROR:.0%})")
+    if not q["reprojection_rms_px"] < 5.0:
+        raise CalibrationRefused(
+            f"refusing the calibration: reprojection RMS {q['reprojection_rms_px']:.2f} px "
+            f"(limit 5 px); check the intrinsics and the recording")
