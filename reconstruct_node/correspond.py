@@ -1,0 +1,443 @@
+"""Inter-camera correspondence of 2-D segments and 3-D points (thesis B.2.3).
+
+Segments of different cameras that are the same marker are linked into
+*threads* (the thesis's transitive closure of the ``matchedSegments`` matrix,
+kept here as a union of segment sets).  Frame by frame (:meth:`Grouper.step`):
+
+1. the segments present in the frame are grouped by the thread they already
+   belong to: a thread with segments in two or more cameras is a 3-D
+   candidate with that camera support (the thesis's first pass);
+2. each candidate is triangulated (eq. B.28) and checked: a member whose ray
+   passes farther than ``match_error_m`` from the point is expelled (a wrong
+   earlier link cannot persist);
+3. segments left alone in their thread are attached to a candidate when their
+   ray passes within ``attach_m`` of its point, no other candidate or dot is
+   within ``ambiguity_m`` and the *possible-segment-match* test passes over
+   the overlap with a member (the group merge of Table B.1 for a candidate
+   with established support);
+4. lone segments of different cameras are paired by the possible-segment-match
+   test — the reconstruction error (half the ray-to-ray distance, eq. B.34) of
+   every frame of their overlap (a window of ``window`` frames around the
+   current one: past only live, past and future offline) has a maximum below
+   ``match_error_m`` (0.7 cm) — when the overlap has at least
+   ``min_overlap`` frames, the mean error is below ``accept_m`` (0.3 cm) and
+   the second-best partner is worse than ``ambiguity_m`` (1 cm) both ways
+   (the thesis's safe selection); step 3 then extends the new pairs to
+   maximal support.  Requiring agreement over many frames is what suppresses
+   the ghosts of Fig. B.4: two markers coplanar with two camera centres in
+   one frame are not coplanar over the whole overlap;
+5. all candidates are triangulated, optionally refined by Gauss-Newton on the
+   reprojection error, and reported with their residual (RMS ray distance,
+   metres) and camera support bitmask.
+
+Letters: C cameras, P points reconstructed in a frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error
+
+
+@dataclass(frozen=True)
+class MatchRules:
+    """Thresholds of the correspondence stage (metres, frames)."""
+
+    match_error_m: float = 0.007
+    accept_m: float = 0.003
+    ambiguity_m: float = 0.010
+    attach_m: float = 0.0035
+    min_overlap: int = 3
+    window: int = 30
+    refine: bool = True
+
+    @classmethod
+    def from_config(cls, sec) -> "MatchRules":
+        g = lambda k, d: getattr(sec, k, d)  # noqa: E731
+        return cls(sec.match_error_m, g("accept_error_m", 0.003), g("ambiguity_m", 0.010),
+                   g("attach_m", 0.0035), g("min_overlap_frames", 3), g("match_window", 30),
+                   g("refine", True))
+
+
+class SegmentTable:
+    """Every 2-D segment of every camera: camera, first frame and per-frame data.
+
+    Per dot it keeps the normalized undistorted coordinates and the world ray
+    direction (unit).  Live, segments grow as frames arrive; offline the
+    table is filled for the whole take first, so that the overlap tests look
+    ahead as the thesis's offline processing did.
+    """
+
+    def __init__(self):
+        self.cam: dict[int, int] = {}
+        self.t0: dict[int, int] = {}
+        self.dirs: dict[int, list] = {}
+        self.xy: dict[int, list] = {}
+        self._arr: dict[int, tuple] = {}
+
+    def add(self, t: int, cam: int, sids: np.ndarray, xy: np.ndarray, dirs: np.ndarray) -> None:
+        for k, s in enumerate(sids.tolist()):
+            if s not in self.t0:
+                self.t0[s] = t
+                self.cam[s] = cam
+                self.dirs[s] = []
+                self.xy[s] = []
+            self.dirs[s].append(dirs[k])
+            self.xy[s].append(xy[k])
+            self._arr.pop(s, None)
+
+    def t1(self, s: int) -> int:
+        """Last frame of segment ``s`` so far."""
+        return self.t0[s] + len(self.dirs[s]) - 1
+
+    def dir_window(self, s: int, a: int, b: int) -> np.ndarray:
+        """Ray directions (b - a + 1, 3) of frames a..b (inclusive, within the segment)."""
+        arr = self._arr.get(s)
+        if arr is None:
+            arr = np.asarray(self.dirs[s])
+            self._arr[s] = arr
+        t0 = self.t0[s]
+        return arr[a - t0:b - t0 + 1]
+
+    def forget_before(self, t: int) -> None:
+        """Drop segments that ended before frame ``t`` (bounded memory live)."""
+        for s in [s for s in self.t0 if self.t1(s) < t]:
+            for d in (self.cam, self.t0, self.dirs, self.xy, self._arr):
+                d.pop(s, None)
+
+
+@dataclass
+class FrameResult:
+    """The 3-D points of one frame.
+
+    Attributes
+    ----------
+    t : int
+        Frame index.
+    tids : (P,) int ndarray
+        Thread of each point (its identity over time).
+    xyz_m : (P, 3) ndarray
+    residual_m : (P,) ndarray
+        RMS distance from the point to its rays.
+    support : (P,) int ndarray
+        Camera bitmask (bit c = camera c of the calibration order).
+    merged : list of (keep, gone)
+        Threads merged during this frame (``gone`` is now ``keep``).
+    """
+
+    t: int
+    tids: np.ndarray
+    xyz_m: np.ndarray
+    residual_m: np.ndarray
+    support: np.ndarray
+    merged: list = field(default_factory=list)
+    n_dots: int = 0
+    n_lone: int = 0
+
+
+class Grouper:
+    """Frame-by-frame grouping of segments into threads and 3-D points."""
+
+    def __init__(self, cameras, rules: MatchRules | None = None,
+                 table: SegmentTable | None = None):
+        self.cameras = list(cameras)
+        self.rules = rules or MatchRules()
+        self.table = table if table is not None else SegmentTable()
+        self.C = len(self.cameras)
+        self.Rt = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in self.cameras])
+        self.centers = np.stack([c.center_m for c in self.cameras])
+        self.f = np.array([0.5 * (c.fx + c.fy) for c in self.cameras])
+        self.thread_of: dict[int, int] = {}
+        self.members: dict[int, set] = {}
+        self._next_tid = 0
+        self._failed: dict[tuple, int] = {}  # pair -> frame of a definite failure
+        self.counters = {"pairs_tested": 0, "pairs_linked": 0, "attached": 0, "expelled": 0}
+
+    # -- thread bookkeeping --------------------------------------------------
+    def _new_thread(self, sid: int) -> int:
+        tid = self._next_tid
+        self._next_tid += 1
+        self.thread_of[sid] = tid
+        self.members[tid] = {sid}
+        return tid
+
+    def _detach(self, sid: int) -> int:
+        old = self.thread_of.get(sid)
+        if old is not None:
+            self.members[old].discard(sid)
+            if not self.members[old]:
+                del self.members[old]
+        return self._new_thread(sid)
+
+    def _conflict(self, ta: int, tb: int) -> bool:
+        """Whether threads ta and tb hold time-overlapping segments of one camera."""
+        tab = self.table
+        by_cam: dict[int, list] = {}
+        for s in self.members[ta]:
+            by_cam.setdefault(tab.cam[s], []).append((tab.t0[s], tab.t1(s)))
+        for s in self.members[tb]:
+            for a, b in by_cam.get(tab.cam[s], ()):
+                if tab.t0[s] <= b and a <= tab.t1(s):
+                    return True
+        return False
+
+    def _merge(self, ta: int, tb: int, merged: list) -> int:
+        if ta == tb:
+            return ta
+        keep, gone = (ta, tb) if len(self.members[ta]) >= len(self.members[tb]) else (tb, ta)
+        for s in self.members[gone]:
+            self.thread_of[s] = keep
+        self.members[keep] |= self.members.pop(gone)
+        merged.append((keep, gone))
+        return keep
+
+    def _link(self, sid: int, target_tid: int, merged: list) -> int:
+        """Put segment ``sid`` (with its thread when compatible) into ``target_tid``."""
+        own = self.thread_of[sid]
+        if own == target_tid:
+            return own
+        if self._conflict(own, target_tid):
+            own = self._detach(sid)
+            if self._conflict(own, target_tid):
+                return -1
+        return self._merge(target_tid, own, merged)
+
+    # -- geometry ------------------------------------------------------------
+    def pair_error(self, sa: int, sb: int, t: int) -> tuple[float, float, int]:
+        """(max, mean, overlap frames) of the two-ray error of segments sa, sb around frame t."""
+        tab = self.table
+        w = self.rules.window
+        a = max(tab.t0[sa], tab.t0[sb], t - w)
+        b = min(tab.t1(sa), tab.t1(sb), t + w)
+        if b < a:
+            return np.inf, np.inf, 0
+        ca, cb = tab.cam[sa], tab.cam[sb]
+        e = two_ray_error(self.centers[ca], tab.dir_window(sa, a, b),
+                          self.centers[cb], tab.dir_window(sb, a, b))
+        return float(e.max()), float(e.mean()), b - a + 1
+
+    def _triangulate(self, xy: np.ndarray, mask: np.ndarray, refine: bool) -> np.ndarray:
+        X = triangulate_nview(self.Rt, xy, mask)
+        if refine:
+            X = refine_nview(self.Rt, xy, X, mask, self.f)
+        return X
+
+    # -- one frame -----------------------------------------------------------
+    def step(self, t: int, sids: list[np.ndarray], xy: list[np.ndarray],
+             dirs: list[np.ndarray]) -> FrameResult:
+        """3-D points of frame ``t``.
+
+        Parameters
+        ----------
+        t : int
+        sids, xy, dirs : list over cameras of (N_c,), (N_c, 2), (N_c, 3)
+            Segment id, normalized undistorted coordinates and world ray
+            direction of every dot of the frame (already in :attr:`table`).
+        """
+        r = self.rules
+        merged: list = []
+        # present dots: sid -> (cam, k)
+        where: dict[int, tuple[int, int]] = {}
+        for c in range(self.C):
+            for k, s in enumerate(sids[c].tolist()):
+                where[s] = (c, k)
+                if s not in self.thread_of:
+                    self._new_thread(s)
+        n_dots = len(where)
+
+        def groups():
+            g: dict[int, dict[int, int]] = {}
+            for s, (c, k) in where.items():
+                tid = self.thread_of[s]
+                d = g.setdefault(tid, {})
+                if c in d:  # two segments of one camera in a thread at once: split
+                    other = d[c]
+                    young = s if self.table.t0[s] >= self.table.t0[other] else other
+                    if young == other:
+                        d[c] = s
+                    tid2 = self._detach(young)
+                    g[tid2] = {c: young}
+                else:
+                    d[c] = s
+            return g
+
+        def build(cands: list[dict[int, int]]):
+            P = len(cands)
+            X = np.full((self.C, P, 2), np.nan)
+            D = np.full((self.C, P, 3), np.nan)
+            for p, d in enumerate(cands):
+                for c, s in d.items():
+                    k = where[s][1]
+                    X[c, p] = xy[c][k]
+                    D[c, p] = dirs[c][k]
+            return X, D
+
+        def check(tids: list[int], g: dict, refine: bool):
+            """Triangulate candidates, expelling bad members; returns (tids, X, D, xyz)."""
+            for _ in range(3):
+                cands = [g[tid] for tid in tids]
+                X, D = build(cands)
+                mask = np.isfinite(X[..., 0])
+                xyz = self._triangulate(X, mask, refine)
+                dist = point_ray_distance(self.centers[:, None, :], D, xyz[None])  # (C, P)
+                depth = np.einsum("cij,pj->cpi", self.Rt[:, :, :3], np.nan_to_num(xyz))[..., 2] \
+                    + self.Rt[:, None, 2, 3]
+                dist = np.where(mask & (depth <= 0), np.inf, dist)
+                bad = np.nan_to_num(np.where(mask, dist, 0.0), nan=np.inf) > r.match_error_m
+                rows = np.flatnonzero(bad.any(axis=0))
+                if not len(rows):
+                    return tids, X, D, xyz, dist
+                keep = []
+                for p in range(len(tids)):
+                    if p not in set(rows.tolist()):
+                        keep.append(tids[p])
+                        continue
+                    d = g[tids[p]]
+                    if len(d) == 2:
+                        s1, s2 = d.values()
+                        young = s1 if self.table.t0[s1] >= self.table.t0[s2] else s2
+                    else:
+                        cs = list(d)
+                        young = d[cs[int(np.nanargmax(np.where(mask[cs, p], dist[cs, p], -1)))]]
+                    c_y = where[young][0]
+                    del d[c_y]
+                    nt = self._detach(young)
+                    g[nt] = {c_y: young}
+                    self.counters["expelled"] += 1
+                    if len(d) >= 2:
+                        keep.append(tids[p])
+                tids = keep
+            cands = [g[tid] for tid in tids]
+            X, D = build(cands)
+            mask = np.isfinite(X[..., 0])
+            xyz = self._triangulate(X, mask, refine)
+            dist = point_ray_distance(self.centers[:, None, :], D, xyz[None])
+            return tids, X, D, xyz, dist
+
+        g = groups()
+        est = [tid for tid, d in g.items() if len(d) >= 2]
+        est, X, D, xyz, _ = check(est, g, refine=False)
+
+        # lone segments: attach to candidates, then pair among themselves, then attach again
+        for rnd in range(2):
+            lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
+            if lone and est:
+                self._attach(t, lone, where, dirs, g, est, xyz, merged)
+            lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
+            if rnd == 0 and len(lone) >= 2:
+                self._pair(t, lone, where, dirs, g, merged)
+            g = groups()
+            est = [tid for tid, d in g.items() if len(d) >= 2]
+            est, X, D, xyz, _ = check(est, g, refine=False)
+            if rnd == 0 and not any(len(d_) == 1 for d_ in g.values()):
+                break
+        est, X, D, xyz, dist = check(est, g, refine=r.refine)
+        mask = np.isfinite(X[..., 0])
+        with np.errstate(invalid="ignore"):
+            res = np.sqrt(np.nanmean(np.where(mask, dist, np.nan) ** 2, axis=0)) if len(est) else \
+                np.zeros(0)
+        support = (mask * (1 << np.arange(self.C))[:, None]).sum(axis=0) if len(est) else \
+            np.zeros(0, int)
+        n_lone = sum(1 for d_ in g.values() if len(d_) == 1)
+        return FrameResult(t, np.asarray(est, dtype=np.int64), xyz.reshape(-1, 3),
+                           np.asarray(res, float), np.asarray(support, np.int64), merged,
+                           n_dots, n_lone)
+
+    def _attach(self, t, lone, where, dirs, g, est, xyz, merged):
+        r = self.rules
+        cams = np.array([where[s][0] for s in lone])
+        D = np.stack([dirs[where[s][0]][where[s][1]] for s in lone])  # (L, 3)
+        d = point_ray_distance(self.centers[cams][:, None, :], D[:, None, :], xyz[None, :, :])
+        # a candidate already holding a segment of that camera cannot take another
+        for p, tid in enumerate(est):
+            for c in g[tid]:
+                d[cams == c, p] = np.inf
+        d = np.nan_to_num(d, nan=np.inf)
+        if d.shape[1] >= 2:
+            part = np.partition(d, 1, axis=1)
+            d1, d2 = part[:, 0], part[:, 1]
+        else:
+            d1, d2 = d[:, 0], np.full(len(lone), np.inf)
+        best = d.argmin(axis=1)
+        ok = (d1 < r.attach_m) & (d2 > r.ambiguity_m)
+        # per candidate and camera: the only lone dot near it
+        for i in np.flatnonzero(ok):
+            same = (cams == cams[i]) & (d[:, best[i]] < r.ambiguity_m)
+            if same.sum() > 1:
+                ok[i] = False
+        for i in np.flatnonzero(ok):
+            s = lone[i]
+            tid = est[best[i]]
+            if cams[i] in g[tid]:
+                continue
+            # confirm over the overlap with a member segment
+            member = max(g[tid].values(), key=lambda m: self.table.t1(m) - self.table.t0[m])
+            emax, _, n = self.pair_error(s, member, t)
+            if not emax < r.match_error_m:
+                continue
+            own = self.thread_of[s]
+            new = self._link(s, tid, merged)
+            if new < 0:
+                continue
+            self.counters["attached"] += 1
+            # keep g consistent: move the lone entry into the candidate
+            gd = g.pop(tid)
+            g.pop(own, None)
+            gd[cams[i]] = s
+            g[new] = gd
+            est[best[i]] = new
+
+    def _pair(self, t, lone, where, dirs, g, merged):
+        r = self.rules
+        by_cam: dict[int, list[int]] = {}
+        for s in lone:
+            by_cam.setdefault(where[s][0], []).append(s)
+        cams = sorted(by_cam)
+        used: set = set()
+        for ia, ca in enumerate(cams):
+            for cb in cams[ia + 1:]:
+                A = [s for s in by_cam[ca] if s not in used]
+                B = [s for s in by_cam[cb] if s not in used]
+                if not A or not B:
+                    continue
+                DA = np.stack([dirs[ca][where[s][1]] for s in A])
+                DB = np.stack([dirs[cb][where[s][1]] for s in B])
+                e1 = two_ray_error(self.centers[ca], DA[:, None, :], self.centers[cb],
+                                   DB[None, :, :])
+                mean = np.full(e1.shape, np.inf)
+                for i, j in zip(*np.nonzero(e1 < r.match_error_m)):
+                    key = (A[i], B[j])
+                    if key in self._failed:
+                        continue
+                    self.counters["pairs_tested"] += 1
+                    emax, emean, n = self.pair_error(A[i], B[j], t)
+                    if emax >= r.match_error_m:
+                        self._failed[key] = t
+                        continue
+                    if n >= r.min_overlap:
+                        mean[i, j] = emean
+                for i, j in self._safe_pairs(mean):
+                    sa, sb = A[i], B[j]
+                    if self._link(sb, self.thread_of[sa], merged) < 0:
+                        continue
+                    used.update((sa, sb))
+                    self.counters["pairs_linked"] += 1
+
+    def _safe_pairs(self, M: np.ndarray) -> list[tuple[int, int]]:
+        """Rows/columns of error matrix M whose best is < accept_m and second > ambiguity_m."""
+        r = self.rules
+        out = []
+        if M.size == 0:
+            return out
+        for i in range(M.shape[0]):
+            j = int(np.argmin(M[i]))
+            if not M[i, j] < r.accept_m:
+                continue
+            row = np.delete(M[i], j)
+            col = np.delete(M[:, j], i)
+            if (row.size and row.min() <= r.ambiguity_m) or (col.size and col.min() <= r.ambiguity_m):
+                continue
+            out.append((i, j))
+        return out
