@@ -126,3 +126,27 @@ def wait_until():
             time.sleep(interval)
 
     return wait
+
+
+@pytest.fixture
+def make_studio(tmp_path, free_port):
+    """``make_studio(cameras=("cam1", "cam2"), name="test", extra="")`` writes a studio TOML
+    whose every endpoint (cameras, reconstruct, tracker/synth and their control sockets,
+    recorder status) is a free local port, and returns its path.  ``extra`` is appended
+    verbatim (more keys for the sections it opens)."""
+    def make(cameras=("cam1", "cam2"), name: str = "test", source: str = "sim:default",
+             extra: str = "", path: Path | None = None) -> Path:
+        ep = lambda: f"tcp://127.0.0.1:{free_port()}"  # noqa: E731
+        lines = ["[studio]", f'name = "{name}"', "rate_hz = 60",
+                 f'recorder_publish = "{ep()}"', ""]
+        for c in cameras:
+            lines += ["[[camera]]", f'id = "{c}"', f'source = "{source}"',
+                      f'publish = "{ep()}"', ""]
+        lines += ["[reconstruct]", f'publish = "{ep()}"', "",
+                  "[tracker]", f'publish = "{ep()}"', f'control = "{ep()}"', "",
+                  "[synth]", f'publish = "{ep()}"', f'command = "{ep()}"', "", extra]
+        p = path or tmp_path / "studio.toml"
+        p.write_text("\n".join(lines) + "\n")
+        return p
+
+    return make
