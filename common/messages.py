@@ -283,8 +283,8 @@ def validate(msg: Any, expect_kind: str | tuple[str, ...] | None = None) -> dict
         raise MessageError("version", f"schema version {msg['v']!r}, this node reads "
                            f"{SCHEMA_VERSION}", "v")
     kind = msg.get("kind")
-    if kind not in SCHEMAS:
-        raise MessageError("kind", f"unknown kind {kind!r}", "kind")
+    if not isinstance(kind, str) or kind not in SCHEMAS:
+        raise MessageError("kind", f"unknown kind {str(kind)[:80]!r}", "kind")
     if expect_kind is not None:
         allowed = (expect_kind,) if isinstance(expect_kind, str) else expect_kind
         if kind not in allowed:

@@ -33,6 +33,8 @@ log = logging.getLogger(__name__)
 TOPIC_RE = re.compile(r"^([a-z_]+)/([A-Za-z0-9_-]{1,64})$")
 #: Most distinct streams one session may hold (a flood of invented topics is rejected).
 MAX_STREAMS = 256
+#: Larger seq jumps are a restarted stream, not loss (2**20 frames: 4.8 h at 60 Hz).
+MAX_GAP = 1 << 20
 #: Longest interval between two logged rejections.
 LOG_EVERY_S = 1.0
 
@@ -123,6 +125,10 @@ class Recorder:
         except MessageError as e:
             self._reject(e, topic)
             return False
+        except Exception as e:  # a validator bug must not stop the recorder: count, log
+            self.hb.error(e)
+            log.exception("internal error validating a message on %r", topic[:80])
+            return False
         try:
             self.writer.write(topic, payload, t_recv_ns)
         except OSError as e:  # disk full, ...: count, log, keep serving
@@ -131,6 +137,10 @@ class Recorder:
             return False
         self.streams.add(topic)
         gap = self.counters.accept(msg)
+        if gap > MAX_GAP:  # not loss: a publisher that restarted its seq far ahead
+            log.warning("%s: seq jumped by %d; taken as a restarted stream", topic, gap)
+            self.counters.lost -= gap
+            gap = 0
         self.hb.dropped += gap
         self.hb.item((t_recv_ns - msg["t_ns"]) * 1e-6)
         return True
