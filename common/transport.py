@@ -201,8 +201,9 @@ class Heartbeat:
         p50, p99 = self.latency()
         msg = encode("status", self.node, self._seq, time.time_ns(), role=self.role,
                      state=self.state, rate_hz=self.rate_hz(), latency_p50_ms=p50,
-                     latency_p99_ms=p99, dropped=int(self.dropped), rejected=int(self.rejected),
-                     errors=int(self.errors), version=__version__)
+                     latency_p99_ms=p99, dropped=_clamp(self.dropped),
+                     rejected=_clamp(self.rejected), errors=_clamp(self.errors),
+                     version=__version__)
         if self.last_error or self.extra:  # extra keys are allowed by SPEC §3
             m = msgpack.unpackb(msg, raw=False)
             m["last_error"] = self.last_error
@@ -222,6 +223,11 @@ class Heartbeat:
         p = self.due()
         if p is not None:
             pub.send(self.topic, p)
+
+
+def _clamp(n) -> int:
+    """A counter as the int64 the status schema allows (a wild seq jump must not kill a node)."""
+    return max(0, min(int(n), 2**63 - 1))
 
 
 def install_signal_handlers() -> threading.Event:

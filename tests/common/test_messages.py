@@ -111,6 +111,9 @@ def test_rejects_unknown_and_unexpected_kind():
     m = valid_map("dots")
     m["kind"] = "blobs"
     assert reason_of(m) == "kind"
+    for unhashable in ({"a": 1}, [1], None, 3):
+        m["kind"] = unhashable
+        assert reason_of(m) == "kind"
     assert reason_of(valid_map("dots"), "markers") == "kind"
     assert reason_of(valid_map("dots"), ("markers", "arm")) == "kind"
     assert decode(encode_map(valid_map("dots")), ("markers", "dots"))["kind"] == "dots"

@@ -156,6 +156,12 @@ def test_heartbeat_status_message():
     assert hb.due(now) is not None and hb.due(now + 0.1) is None and hb.due(now + 0.25)
 
 
+def test_heartbeat_clamps_wild_counters():
+    hb = Heartbeat("n", "r")
+    hb.dropped = 2**64 + 5
+    assert decode(hb.payload())["dropped"] == 2**63 - 1
+
+
 def test_heartbeat_without_samples_has_nan_latency():
     msg = decode(Heartbeat("n", "r").payload())
     assert msg["latency_p50_ms"] != msg["latency_p50_ms"] and msg["rate_hz"] == 0.0
