@@ -388,9 +388,12 @@ def _read_csv(path: Path, up: str) -> MarkerData:
     res = res if has_res else None
     _clean_missing(xyz, res)
     xyz, up = _apply_up(xyz, up, str(path))
-    ts = data[:, 1]
-    dt = np.diff(ts[np.isfinite(ts)])
-    rate = 1.0 / float(np.median(dt)) if dt.size and np.median(dt) > 0 else 60.0
+    ok = np.isfinite(data[:, 1])
+    fr, ts = data[ok, 0], data[ok, 1]
+    if len(ts) >= 2 and ts[-1] > ts[0]:
+        rate = float(fr[-1] - fr[0]) / float(ts[-1] - ts[0])
+    else:
+        rate = 60.0
     labels = [strip_prefix(s) for s in order]
     labels, xyz, res, unl = _split_unlabeled(labels, xyz, res)
     return MarkerData(labels, xyz, round(rate, 6), int(data[0, 0]), res, unl,
@@ -626,7 +629,7 @@ def _write_csv(path: Path, data: MarkerData) -> None:
         w.writerow(header)
         for t in range(T):
             f = data.first_frame + t
-            row = [str(f), f"{f / data.rate_hz:.6f}"]
+            row = [str(f), f"{f / data.rate_hz:.9f}"]
             for m in range(M):
                 p = xyz[t, m] * 1e3
                 row += [_fmt(v, 4) for v in p]
