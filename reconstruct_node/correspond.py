@@ -151,6 +151,7 @@ class Grouper:
         self.f = np.array([0.5 * (c.fx + c.fy) for c in self.cameras])
         self.thread_of: dict[int, int] = {}
         self.members: dict[int, set] = {}
+        self.point_frames: dict[int, set] = {}  # frames where a thread was a 3-D point
         self._next_tid = 0
         self._failed: dict[tuple, int] = {}  # pair -> frame of a definite failure
         self.counters = {"pairs_tested": 0, "pairs_linked": 0, "attached": 0, "expelled": 0}
@@ -169,10 +170,14 @@ class Grouper:
             self.members[old].discard(sid)
             if not self.members[old]:
                 del self.members[old]
+                self.point_frames.pop(old, None)
         return self._new_thread(sid)
 
     def _conflict(self, ta: int, tb: int) -> bool:
         """Whether threads ta and tb hold time-overlapping segments of one camera."""
+        pa, pb = self.point_frames.get(ta), self.point_frames.get(tb)
+        if pa and pb and not pa.isdisjoint(pb):
+            return True  # both were 3-D points in one frame: different markers
         tab = self.table
         by_cam: dict[int, list] = {}
         for s in self.members[ta]:
@@ -190,6 +195,9 @@ class Grouper:
         for s in self.members[gone]:
             self.thread_of[s] = keep
         self.members[keep] |= self.members.pop(gone)
+        pg = self.point_frames.pop(gone, None)
+        if pg:
+            self.point_frames.setdefault(keep, set()).update(pg)
         merged.append((keep, gone))
         return keep
 
@@ -333,6 +341,26 @@ class Grouper:
             est, X, D, xyz, _ = check(est, g, refine=False)
             if rnd == 0 and not any(len(d_) == 1 for d_ in g.values()):
                 break
+        # one marker reconstructed twice from disjoint camera sets: merge the two candidates
+        if len(est) >= 2:
+            dd = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
+            np.fill_diagonal(dd, np.inf)
+            changed = False
+            for i, j in zip(*np.nonzero(np.triu(dd < r.attach_m))):
+                ti, tj = est[i], est[j]
+                if ti == tj or ti not in g or tj not in g or set(g[ti]) & set(g[tj]):
+                    continue
+                others_i = np.delete(dd[i], [i, j])
+                if others_i.size and others_i.min() < r.ambiguity_m:
+                    continue
+                if self._conflict(ti, tj):
+                    continue
+                keep = self._merge(ti, tj, merged)
+                gone = tj if keep == ti else ti
+                g[keep] = {**g.pop(gone), **g[keep]}
+                changed = True
+            if changed:
+                est = [tid for tid, d in g.items() if len(d) >= 2]
         est, X, D, xyz, dist = check(est, g, refine=r.refine)
         mask = np.isfinite(X[..., 0])
         with np.errstate(invalid="ignore"):
@@ -341,6 +369,8 @@ class Grouper:
         support = (mask * (1 << np.arange(self.C))[:, None]).sum(axis=0) if len(est) else \
             np.zeros(0, int)
         n_lone = sum(1 for d_ in g.values() if len(d_) == 1)
+        for tid in est:
+            self.point_frames.setdefault(tid, set()).add(t)
         return FrameResult(t, np.asarray(est, dtype=np.int64), xyz.reshape(-1, 3),
                            np.asarray(res, float), np.asarray(support, np.int64), merged,
                            n_dots, n_lone)

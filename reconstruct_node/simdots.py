@@ -37,7 +37,7 @@ def ring_rig(n: int = 4, radius_m: float = 5.0, height_m: float = 2.5, f_px: flo
     cams = []
     for i in range(n):
         a = 2 * np.pi * i / n + np.pi / n
-        eye = (radius_m * np.cos(a), radius_m * np.sin(a), height_m)
+        eye = (radius_m * np.cos(a), radius_m * np.sin(a), height_m + 0.25 * (i % 2))
         cams.append(Camera.look_at(f"cam{i + 1}", width, height, f_px, eye, target,
                                    dist=np.array([k1, 0, 0, 0, 0.0])))
     return cams
@@ -177,7 +177,7 @@ def synthetic_walk(seconds: float = 4.0, rate_hz: float = 60.0, speed_m_s: float
     put("FHEAD", 0.10, 0.0, 1.68)
     put("LHEAD", 0.02, 0.075, 1.66)
     put("RHEAD", 0.02, -0.075, 1.66)
-    put("NECK", -0.06, 0.0, 1.50)
+    put("NECK", -0.13, 0.0, 1.50)
     put("LSHO", 0.0, 0.19, 1.45)
     put("RSHO", 0.0, -0.19, 1.45)
     for side, sgn, phase in (("L", 1, 0.0), ("R", -1, np.pi)):
@@ -201,5 +201,15 @@ def synthetic_walk(seconds: float = 4.0, rate_hz: float = 60.0, speed_m_s: float
         out[:, MI[side + "KNE"]] = kne + np.stack([x0, np.zeros(T), bob], 1)
         out[:, MI[side + "ANK"]] = ank + np.stack([x0, np.zeros(T), bob], 1)
         out[:, MI[side + "TOE"]] = toe + np.stack([x0, np.zeros(T), bob], 1)
+    # pelvis/trunk yaw and lateral sway about the walking line, so that no two markers
+    # move by the same pure translation (which real bodies never do)
+    yaw = 0.12 * np.sin(ph)[:, None]
+    sway = 0.03 * np.sin(ph + 0.5)[:, None]
+    rel = out - np.stack([x0, np.zeros(T), np.zeros(T)], 1)[:, None, :]
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    x, y = rel[..., 0].copy(), rel[..., 1].copy()
+    rel[..., 0] = c * x - s_ * y
+    rel[..., 1] = s_ * x + c * y + sway
+    out = rel + np.stack([x0, np.zeros(T), np.zeros(T)], 1)[:, None, :]
     out += rng.normal(0, 0.002, (1, 18, 3))  # a little asymmetry
     return out

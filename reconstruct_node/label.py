@@ -1,0 +1,424 @@
+"""Labelling: threads into chords (thesis B.2.3, 'Connecting threads into labeled chords').
+
+A *thread* (one identity from :mod:`reconstruct_node.correspond`) is one
+marker for as long as it lives.  A *chord* is the list of threads that carry
+the same label.  Labelling therefore decides, for each thread, which of the
+18 markers (SPEC §6) it is:
+
+* **initial labelling**, never by hand: at the first frame where all 18
+  markers are reconstructed, from the anatomy of the marker set — the three
+  highest points are the head and their triangle gives front, left and right
+  (``FHEAD`` is the vertex opposite the widest edge that is in front of the
+  others; left is up × forward); neck and shoulders come next by height and
+  lateral order, then the limb chains are chosen among the remaining points
+  by a cost on the segment lengths of a scaled adult template (upper arm,
+  forearm, thigh, shank, foot, pelvis, trunk), vertical order and side.  A
+  recording that starts mid-walk is labelled this way; ``start_pose``
+  (``standing``, ``t-pose``) adds the pose's own prior;
+* **statistics**: the mean and standard deviation of the 3-D distance between
+  every two labelled markers, accumulated over the frames labelled so far;
+* **new threads** (after occlusions) get the free label — a label whose
+  thread is not present — of best fit: the mean squared z-score of the
+  distances to the present labelled markers, over the most rigid partners
+  (smallest standard deviation); a minimum-cost assignment over all new
+  threads of the frame, accepted only below ``max_cost`` and with a margin
+  over the next-best label;
+* **left/right swaps**: each frame every L/R pair present is tested against
+  its swap; a swap that fits better by ``swap_factor`` for ``swap_frames``
+  consecutive frames is repaired;
+* offline, labelling runs forwards and backwards from the first labelled
+  frame.
+
+Letters: M = 18 markers, P points in a frame.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from common.conventions import MARKER_INDEX as MI
+from common.conventions import MARKERS
+
+M = len(MARKERS)
+
+#: Standing adult template (x forward, y left, z up), metres; height about 1.75 m.
+TEMPLATE = {
+    "FHEAD": (0.10, 0.0, 1.68), "LHEAD": (0.02, 0.075, 1.66), "RHEAD": (0.02, -0.075, 1.66),
+    "NECK": (-0.10, 0.0, 1.50), "LSHO": (0.0, 0.19, 1.45), "RSHO": (0.0, -0.19, 1.45),
+    "LELB": (-0.02, 0.21, 1.16), "RELB": (-0.02, -0.21, 1.16),
+    "LWRI": (0.02, 0.22, 0.90), "RWRI": (0.02, -0.22, 0.90),
+    "LHIP": (0.0, 0.12, 0.95), "RHIP": (0.0, -0.12, 0.95),
+    "LKNE": (0.02, 0.12, 0.50), "RKNE": (0.02, -0.12, 0.50),
+    "LANK": (-0.02, 0.12, 0.08), "RANK": (-0.02, -0.12, 0.08),
+    "LTOE": (0.12, 0.12, 0.03), "RTOE": (0.12, -0.12, 0.03),
+}
+TEMPLATE_XYZ = np.array([TEMPLATE[n] for n in MARKERS])
+#: pairs whose distance changes little with pose (limb segments, pelvis, trunk)
+RIGID = [("FHEAD", "LHEAD"), ("FHEAD", "RHEAD"), ("LHEAD", "RHEAD"),
+         ("NECK", "LSHO"), ("NECK", "RSHO"), ("LSHO", "RSHO"),
+         ("LSHO", "LELB"), ("RSHO", "RELB"), ("LELB", "LWRI"), ("RELB", "RWRI"),
+         ("LHIP", "RHIP"), ("LSHO", "LHIP"), ("RSHO", "RHIP"),
+         ("LHIP", "LKNE"), ("RHIP", "RKNE"), ("LKNE", "LANK"), ("RKNE", "RANK"),
+         ("LANK", "LTOE"), ("RANK", "RTOE")]
+LR_PAIRS = [(MI["L" + n], MI["R" + n]) for n in
+            ("HEAD", "SHO", "ELB", "WRI", "HIP", "KNE", "ANK", "TOE")]
+
+
+@dataclass(frozen=True)
+class LabelRules:
+    """Thresholds of the labelling stage."""
+
+    max_cost: float = 16.0  # mean squared z-score (4 sigma RMS)
+    margin: float = 2.0  # the next-best label must cost this many times more
+    partners: int = 6
+    std_floor_m: float = 0.01
+    min_samples: int = 10
+    swap_factor: float = 4.0
+    swap_frames: int = 5
+    init_max_cost: float = 6.0  # mean squared z-score of the anatomical fit
+    template_sigma_m: float = 0.06
+
+
+def _d(a, b):
+    return np.linalg.norm(a - b, axis=-1)
+
+
+def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto") -> tuple[np.ndarray, float]:
+    """Label points of one frame from the anatomy of the 18-marker set.
+
+    Parameters
+    ----------
+    xyz_m : (P, 3) ndarray, P >= 18 (world, Z up)
+    start_pose : ``"auto"``, ``"standing"`` or ``"t-pose"``
+
+    Returns
+    -------
+    labels : (P,) int ndarray
+        Index into :data:`~common.conventions.MARKERS`, -1 for points left over.
+    cost : float
+        Mean squared z-score of the template segment lengths (lower is better;
+        inf when no labelling was found).
+    """
+    if start_pose not in ("auto", "standing", "t-pose"):
+        raise ValueError(f"start_pose must be auto|standing|t-pose, got {start_pose!r}")
+    X = np.asarray(xyz_m, float)
+    P = len(X)
+    if P < M or P > M + 2 or not np.isfinite(X).all():
+        return np.full(P, -1), np.inf
+    order = np.argsort(-X[:, 2])
+    scale = float(np.mean(X[order[:3], 2])) / 1.67
+    tmpl = {(a, b): scale * float(np.linalg.norm(TEMPLATE_XYZ[MI[a]] - TEMPLATE_XYZ[MI[b]]))
+            for a, b in RIGID}
+    sig = 0.04 * max(scale, 0.5)
+
+    def seg_cost(assign: dict, pairs) -> float:
+        c = 0.0
+        for a, b in pairs:
+            if a in assign and b in assign:
+                c += ((np.linalg.norm(X[assign[a]] - X[assign[b]]) - tmpl[(a, b)]) / sig) ** 2
+        return c
+
+    best = (np.inf, None)
+    head = order[:3]
+    # FHEAD is opposite the widest edge of the head triangle (LHEAD-RHEAD, the head's width)
+    opp = np.array([np.linalg.norm(X[head[(f + 1) % 3]] - X[head[(f + 2) % 3]]) for f in range(3)])
+    fs = [f for f in np.argsort(-opp) if opp.max() - opp[f] < 0.01]
+    for f in fs:
+        F = head[f]
+        a, b = [head[i] for i in range(3) if i != f]
+        mid = 0.5 * (X[a] + X[b])
+        fwd = X[F] - mid
+        fwd[2] = 0
+        if np.linalg.norm(fwd) < 1e-6:
+            continue
+        fwd /= np.linalg.norm(fwd)
+        left = np.cross([0, 0, 1.0], fwd)
+        L, R = (a, b) if (X[a] - mid) @ left > 0 else (b, a)
+        asg = {"FHEAD": F, "LHEAD": L, "RHEAD": R}
+        hc = seg_cost(asg, RIGID[:3])
+        center = mid
+        rest = [i for i in order if i not in (F, L, R)]
+        # neck and shoulders among the highest of the rest
+        top = rest[:7]
+        ups = []
+        for n, ls, rs in itertools.permutations(top, 3):
+            lat_l = (X[ls] - center) @ left
+            lat_r = (X[rs] - center) @ left
+            if not (lat_l > 0 > lat_r):
+                continue
+            a2 = dict(asg, NECK=n, LSHO=ls, RSHO=rs)
+            c = seg_cost(a2, RIGID[3:6])
+            c += ((X[n] - center) @ fwd > 0.02) * 4.0  # the neck is behind the head's centre
+            ups.append((c, a2))
+        ups.sort(key=lambda u: u[0])
+        for uc, a2 in ups[:3]:
+            rest2 = np.array([i for i in rest if i not in (a2["NECK"], a2["LSHO"], a2["RSHO"])])
+            torso = X[a2["NECK"]]
+            # arms: ordered (LELB, LWRI, RELB, RWRI) over the rest, vectorized
+            perms = np.array(list(itertools.permutations(range(len(rest2)), 4)))
+            idx = rest2[perms]
+            Pp = X[idx]  # (n, 4, 3)
+            c = ((_d(Pp[:, 0], X[a2["LSHO"]]) - tmpl[("LSHO", "LELB")]) / sig) ** 2
+            c += ((_d(Pp[:, 1], Pp[:, 0]) - tmpl[("LELB", "LWRI")]) / sig) ** 2
+            c += ((_d(Pp[:, 2], X[a2["RSHO"]]) - tmpl[("RSHO", "RELB")]) / sig) ** 2
+            c += ((_d(Pp[:, 3], Pp[:, 2]) - tmpl[("RELB", "RWRI")]) / sig) ** 2
+            lat = (Pp - torso) @ left
+            c += 4.0 * ((lat[:, 0] < 0).astype(float) + (lat[:, 2] > 0))
+            c += 1.0 * ((lat[:, 1] < 0).astype(float) + (lat[:, 3] > 0))
+            if start_pose == "standing":
+                c += 4.0 * ((Pp[:, 1, 2] > Pp[:, 0, 2]).astype(float) + (Pp[:, 3, 2] > Pp[:, 2, 2]))
+            elif start_pose == "t-pose":
+                c += (((Pp[:, :, 2] - X[a2["LSHO"], 2]) / sig) ** 2).sum(axis=1)
+            for k in np.argsort(c)[:10]:
+                a3 = dict(a2, LELB=idx[k, 0], LWRI=idx[k, 1], RELB=idx[k, 2], RWRI=idx[k, 3])
+                used = set(idx[k].tolist())
+                rest3 = np.array([i for i in rest2 if i not in used])
+                if len(rest3) > 8:
+                    rest3 = rest3[np.argsort(X[rest3, 2])[:8]]
+                if len(rest3) < 8:
+                    continue
+                # hips and knees, then ankles and toes
+                lp = np.array(list(itertools.permutations(range(len(rest3)), 4)))
+                Q = X[rest3[lp]]  # (n, 4, 3): LHIP RHIP LKNE RKNE
+                cl = ((_d(Q[:, 0], Q[:, 1]) - tmpl[("LHIP", "RHIP")]) / sig) ** 2
+                cl += ((_d(Q[:, 0], X[a3["LSHO"]]) - tmpl[("LSHO", "LHIP")]) / sig) ** 2
+                cl += ((_d(Q[:, 1], X[a3["RSHO"]]) - tmpl[("RSHO", "RHIP")]) / sig) ** 2
+                cl += ((_d(Q[:, 0], Q[:, 2]) - tmpl[("LHIP", "LKNE")]) / sig) ** 2
+                cl += ((_d(Q[:, 1], Q[:, 3]) - tmpl[("RHIP", "RKNE")]) / sig) ** 2
+                cl += 4.0 * ((Q[:, 2, 2] > Q[:, 0, 2]).astype(float) + (Q[:, 3, 2] > Q[:, 1, 2]))
+                latq = (Q - torso) @ left
+                cl += 4.0 * ((latq[:, 0] < 0).astype(float) + (latq[:, 1] > 0))
+                cl += 1.0 * (latq[:, 2] < latq[:, 3])
+                for j in np.argsort(cl)[:3]:
+                    hk = rest3[lp[j]]
+                    rest4 = np.array([i for i in rest3 if i not in set(hk.tolist())])
+                    fp = np.array(list(itertools.permutations(range(len(rest4)), 4)))
+                    Fq = X[rest4[fp]]  # LANK RANK LTOE RTOE
+                    cf = np.zeros(len(fp))
+                    for s_, sd in enumerate("LR"):
+                        kn = X[hk[2 + s_]]
+                        an, to = Fq[:, s_], Fq[:, 2 + s_]
+                        cf += ((_d(an, kn) - tmpl[(sd + "KNE", sd + "ANK")]) / sig) ** 2
+                        cf += ((_d(an, to) - tmpl[(sd + "ANK", sd + "TOE")]) / sig) ** 2
+                        cf += 4.0 * (an[:, 2] > kn[2])
+                        cf += 4.0 * (((to - an) @ fwd) < 0)  # toes in front of the ankle
+                    latf = (Fq - torso) @ left
+                    cf += 1.0 * ((latf[:, 0] < latf[:, 1]).astype(float) + (latf[:, 2] < latf[:, 3]))
+                    k2 = int(np.argmin(cf))
+                    total = hc + uc + c[k] + cl[j] + cf[k2]
+                    if total < best[0]:
+                        a4 = dict(a3)
+                        for name, q in zip(("LHIP", "RHIP", "LKNE", "RKNE"), hk):
+                            a4[name] = q
+                        for name, q in zip(("LANK", "RANK", "LTOE", "RTOE"), rest4[fp[k2]]):
+                            a4[name] = q
+                        best = (total, a4)
+    if best[1] is None:
+        return np.full(P, -1), np.inf
+    out = np.full(P, -1)
+    for name, i in best[1].items():
+        out[i] = MI[name]
+    return out, best[0] / len(RIGID)
+
+
+@dataclass
+class LabelState:
+    """Per-thread labels and inter-marker distance statistics."""
+
+    label_of: dict = field(default_factory=dict)  # thread -> marker index
+    n: np.ndarray = field(default_factory=lambda: np.zeros((M, M)))
+    s1: np.ndarray = field(default_factory=lambda: np.zeros((M, M)))
+    s2: np.ndarray = field(default_factory=lambda: np.zeros((M, M)))
+    events: list = field(default_factory=list)
+    initialized: bool = False
+
+    def add(self, lab: np.ndarray, xyz: np.ndarray) -> None:
+        if len(lab) < 2:
+            return
+        d = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
+        ix = np.ix_(lab, lab)
+        self.n[ix] += 1
+        self.s1[ix] += d
+        self.s2[ix] += d * d
+
+    def mean_std(self, floor: float) -> tuple[np.ndarray, np.ndarray]:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mu = self.s1 / self.n
+            var = self.s2 / self.n - mu * mu
+        sd = np.sqrt(np.maximum(np.nan_to_num(var), 0.0))
+        return mu, np.maximum(sd, floor)
+
+
+class Labeller:
+    """Frame-by-frame labelling of threads (live, or one direction of an offline sweep)."""
+
+    def __init__(self, rules: LabelRules | None = None, state: LabelState | None = None,
+                 start_pose: str = "auto"):
+        self.rules = rules or LabelRules()
+        self.state = state or LabelState()
+        self.start_pose = start_pose
+        self._swap_run = np.zeros(len(LR_PAIRS), int)
+
+    def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray) -> bool:
+        lab, cost = anatomy_labels(xyz, self.start_pose)
+        if not cost < self.rules.init_max_cost:
+            return False
+        st = self.state
+        for p in np.flatnonzero(lab >= 0):
+            st.label_of[int(tids[p])] = int(lab[p])
+        st.initialized = True
+        st.events.append({"frame": int(t), "event": "initial", "cost": float(cost)})
+        return True
+
+    def _costs(self, xyz_u: np.ndarray, cand: list[int], lab: np.ndarray, xyz: np.ndarray,
+               mu, sd, exclude=()) -> np.ndarray:
+        """Cost (U, len(cand)) of new points as each candidate label."""
+        r = self.rules
+        st = self.state
+        keep = np.array([l_ not in exclude for l_ in lab.tolist()], bool)
+        lab, xyz = lab[keep], xyz[keep]
+        out = np.full((len(xyz_u), len(cand)), np.inf)
+        if len(lab) == 0:
+            return out
+        d = np.linalg.norm(xyz_u[:, None] - xyz[None], axis=2)  # (U, K)
+        for j, L in enumerate(cand):
+            ok = st.n[L, lab] >= r.min_samples
+            if not ok.any():
+                continue
+            s = sd[L, lab][ok]
+            pick = np.argsort(s)[:r.partners]
+            z = (d[:, ok][:, pick] - mu[L, lab][ok][pick]) / s[pick]
+            out[:, j] = (z * z).mean(axis=1)
+        return out
+
+    def step(self, t: int, tids: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """Label (P,) of each point of frame t (-1 = unlabelled)."""
+        r = self.rules
+        st = self.state
+        tids = np.asarray(tids)
+        P = len(tids)
+        if not st.initialized:
+            if P < M or not self.try_init(t, tids, xyz):
+                return np.full(P, -1)
+        lab = np.array([st.label_of.get(int(u), -1) for u in tids], dtype=np.int64)
+        mu, sd = st.mean_std(r.std_floor_m)
+        # two present threads with one label: keep the better fit
+        for L in np.unique(lab[lab >= 0]):
+            who = np.flatnonzero(lab == L)
+            if len(who) > 1:
+                others = lab >= 0
+                others[who] = False
+                c = self._costs(xyz[who], [int(L)], lab[others], xyz[others], mu, sd)[:, 0]
+                best = who[int(np.argmin(c))]
+                for p in who:
+                    if p != best:
+                        st.label_of.pop(int(tids[p]), None)
+                        lab[p] = -1
+                st.events.append({"frame": int(t), "event": "duplicate", "label": MARKERS[L]})
+        new = np.flatnonzero(lab < 0)
+        free = sorted(set(range(M)) - set(lab[lab >= 0].tolist()))
+        if len(new) and free:
+            known = lab >= 0
+            cost = self._costs(xyz[new], free, lab[known], xyz[known], mu, sd)
+            fin = np.where(np.isfinite(cost), cost, 1e9)
+            rows, cols = linear_sum_assignment(fin)
+            for i, j in zip(rows, cols):
+                c = cost[i, j]
+                if not c < r.max_cost:
+                    continue
+                alt = np.delete(cost[i], j)
+                if alt.size and alt.min() < r.margin * c:
+                    continue
+                L = free[j]
+                st.label_of[int(tids[new[i]])] = L
+                lab[new[i]] = L
+                st.events.append({"frame": int(t), "event": "label", "label": MARKERS[L],
+                                  "thread": int(tids[new[i]]), "cost": float(c)})
+        # left/right swaps
+        pos = {int(L): p for p, L in enumerate(lab.tolist()) if L >= 0}
+        for k, (a, b) in enumerate(LR_PAIRS):
+            if a not in pos or b not in pos:
+                self._swap_run[k] = 0
+                continue
+            pa, pb = pos[a], pos[b]
+            others = np.array([p not in (pa, pb) and lab[p] >= 0 for p in range(P)], bool)
+            c = self._costs(xyz[[pa, pb]], [a, b], lab[others], xyz[others], mu, sd)
+            cur = c[0, 0] + c[1, 1]
+            swp = c[0, 1] + c[1, 0]
+            if np.isfinite(cur) and swp * r.swap_factor < cur:
+                self._swap_run[k] += 1
+            else:
+                self._swap_run[k] = 0
+            if self._swap_run[k] >= r.swap_frames:
+                ua, ub = int(tids[pa]), int(tids[pb])
+                st.label_of[ua], st.label_of[ub] = b, a
+                lab[pa], lab[pb] = b, a
+                self._swap_run[k] = 0
+                st.events.append({"frame": int(t), "event": "swap",
+                                  "labels": [MARKERS[a], MARKERS[b]]})
+        ok = lab >= 0
+        st.add(lab[ok], xyz[ok])
+        return lab
+
+
+@dataclass
+class SequenceLabels:
+    """Offline labelling result: label of every point of every frame."""
+
+    label_of_point: list  # over T of (P,) int arrays
+    events: list
+    init_frame: int
+
+
+def canonical_tids(frames) -> list[np.ndarray]:
+    """Thread ids of every frame mapped through all later merges (one id per marker identity)."""
+    parent: dict[int, int] = {}
+
+    def find(u):
+        while u in parent:
+            u = parent[u]
+        return u
+
+    for fr in frames:
+        for keep, gone in fr.merged:
+            a, b = find(keep), find(gone)
+            if a != b:
+                parent[b] = a
+    return [np.array([find(int(u)) for u in fr.tids], dtype=np.int64) for fr in frames]
+
+
+def label_sequence(frames, rules: LabelRules | None = None, start_pose: str = "auto"
+                   ) -> SequenceLabels:
+    """Label a whole take: initial labelling at the first frame it succeeds, then both ways."""
+    rules = rules or LabelRules()
+    T = len(frames)
+    tids = canonical_tids(frames)
+    out = [np.full(len(fr.tids), -1, dtype=np.int64) for fr in frames]
+    st = LabelState()
+    fwd = Labeller(rules, st, start_pose)
+    t_init = -1
+    for t in range(T):
+        if len(tids[t]) >= M and fwd.try_init(t, tids[t], frames[t].xyz_m):
+            t_init = t
+            break
+    if t_init < 0:
+        return SequenceLabels(out, [{"frame": -1, "event": "no initial labelling"}], -1)
+    for t in range(t_init, T):
+        out[t] = fwd.step(t, tids[t], frames[t].xyz_m)
+    bwd = Labeller(rules, st, start_pose)
+    for t in range(t_init - 1, -1, -1):
+        out[t] = bwd.step(t, tids[t], frames[t].xyz_m)
+    # a thread's final label holds for its whole life (swaps repair earlier frames too)
+    for t in range(T):
+        out[t] = np.array([st.label_of.get(int(u), -1) for u in tids[t]], dtype=np.int64)
+        lab = out[t]
+        if (lab >= 0).sum() != len(np.unique(lab[lab >= 0])):
+            seen = set()
+            for p, L in enumerate(lab.tolist()):
+                if L >= 0 and L in seen:
+                    lab[p] = -1
+                seen.add(L)
+    return SequenceLabels(out, st.events, t_init)
