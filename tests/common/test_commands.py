@@ -18,7 +18,9 @@ from common.sessions import SessionReader, SessionWriter
 from common.transport import Heartbeat, Publisher, Subscriber
 
 DATA = Path(__file__).resolve().parents[1] / "data"
-WALK4 = DATA / "walk4_dots"
+WALK4 = DATA / "walk4_dots"  # recorded by `lumocap record` from synthetic publishers
+SIM_WALK4 = DATA / "sim_walk4"  # `lumocap simulate --motion builtin:walk --seconds 2`
+SESSIONS = [WALK4, SIM_WALK4]
 
 
 def heartbeat_once(sub, timeout_s=30.0):
@@ -46,31 +48,39 @@ def stop(proc, timeout=20):
     return out, err
 
 
-def test_committed_session_is_valid():
-    r = SessionReader(WALK4)
+@pytest.mark.parametrize("session", SESSIONS, ids=lambda p: p.name)
+def test_committed_session_is_valid(session):
+    r = SessionReader(session)
     assert sorted(r.topics) == ["dots/cam1", "dots/cam2", "dots/cam3", "dots/cam4"]
     for t in r.topics:
         msgs = list(r.messages(t, "dots"))
         assert len(msgs) == 120 and r.rejected[t] == 0 and r.truncated[t] == 0
         assert [m["seq"] for m in msgs] == list(range(120))
         assert all(m["cam"] == t.split("/")[1] and m["dots"].shape[1] == 3 for m in msgs)
+        assert sum(len(m["dots"]) for m in msgs) > 600
     assert session_config(r, None).camera("cam2").publish.startswith("tcp://")
 
 
-def test_replay_into_record_reproduces_the_committed_session(tmp_path, make_studio, spawn_cli,
-                                                             run_cli):
+def test_simulated_session_carries_ground_truth():
+    gt = SIM_WALK4 / "ground_truth"
+    assert (gt / "markers.c3d").is_file() and (gt / "calibration.toml").is_file()
+
+
+@pytest.mark.parametrize("session", SESSIONS, ids=lambda p: p.name)
+def test_replay_into_record_reproduces_the_committed_session(session, tmp_path, make_studio,
+                                                             spawn_cli, run_cli):
     """tests/data session -> `lumocap replay` -> `lumocap record` -> the same messages."""
     cfg_path = make_studio(cameras=("cam1", "cam2", "cam3", "cam4"))
     out = tmp_path / "S"
     rec = start_recorder(spawn_cli, cfg_path, out)
-    cp = run_cli("replay", "--session", WALK4, "--config", cfg_path, "--speed", "max",
+    cp = run_cli("replay", "--session", session, "--config", cfg_path, "--speed", "max",
                  "--json", tmp_path / "replay.json", timeout=60)
     summary = json.loads((tmp_path / "replay.json").read_text())
     assert summary["sent"] == 480 and summary["subscribers_joined"] is True
     assert "replayed 480 messages" in cp.stdout
     time.sleep(0.5)
     stop(rec)
-    a, b = SessionReader(WALK4), SessionReader(out)
+    a, b = SessionReader(session), SessionReader(out)
     assert sorted(b.topics) == sorted(a.topics)
     for t in a.topics:
         assert [r.payload for r in b.records(t)] == [r.payload for r in a.records(t)], t

@@ -2,6 +2,10 @@
 
     python tests/data/make_sessions.py
 
+``sim_walk4``: ``lumocap simulate --motion builtin:walk --seconds 2 --seed 0`` (the
+simulated studio: 4 cameras, 60 Hz, dots from the capture node's detector,
+plus ``ground_truth/``).
+
 ``walk4_dots``: 4 cameras on a 180° arc around the capture floor, 60 Hz,
 2 s, dots only.  It is recorded the way the studio records: a real
 ``lumocap record`` process subscribed to four synthetic publishers that send,
@@ -126,7 +130,15 @@ def make_walk4(out: Path, seconds: float = 2.0, rate_hz: float = 60.0) -> int:
     return n
 
 
+def make_sim_walk4(out: Path) -> None:
+    if out.exists():
+        shutil.rmtree(out)
+    subprocess.run([sys.executable, "-m", "common.cli", "simulate", "--motion", "builtin:walk",
+                    "--seconds", "2", "--seed", "0", "--out", out], cwd=REPO, check=True)
+
+
 if __name__ == "__main__":
     here = Path(__file__).resolve().parent
+    make_sim_walk4(here / "sim_walk4")
     n = make_walk4(here / "walk4_dots")
     print(f"walk4_dots: sent {n} dots messages", file=sys.stderr)
