@@ -205,6 +205,11 @@ def twist_exp(i: int, theta: float, L_upper_m: float) -> np.ndarray:
     return g
 
 
+def _cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
 def forward_kinematics(arm: ArmModel, theta_rad) -> tuple[np.ndarray, np.ndarray]:
     """Joint positions and their Jacobians.
 
@@ -234,11 +239,11 @@ def forward_kinematics(arm: ArmModel, theta_rad) -> tuple[np.ndarray, np.ndarray
     w4 = R123 @ ez  # through the elbow
     d = np.zeros((4, 3, 4))
     for j in range(1, 4):
-        d[j, :, 0] = np.cross(w1, rel[j])
-        d[j, :, 1] = np.cross(w2, rel[j])
-        d[j, :, 2] = np.cross(w3, rel[j])
+        d[j, :, 0] = _cross(w1, rel[j])
+        d[j, :, 1] = _cross(w2, rel[j])
+        d[j, :, 2] = _cross(w3, rel[j])
     for j in (2, 3):
-        d[j, :, 3] = np.cross(w4, rel[j] - E)
+        d[j, :, 3] = _cross(w4, rel[j] - E)
     return rel + arm.shoulder_m, d
 
 
@@ -320,8 +325,28 @@ class Contour:
     depth_m: np.ndarray
 
 
-def arm_contour(arm: ArmModel, cam: Camera, theta_rad) -> Contour:
-    """The five predicted boundaries and their exact θ-derivatives (thesis Figs 2.5-2.7)."""
+def _stretch(rho, drho, q, dq, n, dn, exact: bool):
+    """Half-width of a sphere's image in direction n: ρ·sqrt(1 + (n·q)²) (beyond the thesis).
+
+    Off the optical axis a sphere of image radius ρ = r/z projects to an
+    ellipse stretched radially by sqrt(1 + |q|²); its support in the
+    direction n is ρ·sqrt(1 + (n·q)²).  The thesis uses ρ (Fig. 2.6); that
+    underestimates the width by up to ~7 % at the edge of a 60° view.
+    """
+    if not exact:
+        return rho, drho
+    nq = float(n @ q)
+    k = math.sqrt(1.0 + nq * nq)
+    dnq = q @ dn + n @ dq  # (4,)
+    return rho * k, drho * k + rho * nq / k * dnq
+
+
+def arm_contour(arm: ArmModel, cam: Camera, theta_rad, exact_width: bool = True) -> Contour:
+    """The five predicted boundaries and their exact θ-derivatives (thesis Figs 2.5-2.7).
+
+    ``exact_width=False`` is the thesis's scaled radius r/z; True (default)
+    adds the off-axis stretch of :func:`_stretch`.
+    """
     J, dJ = forward_kinematics(arm, theta_rad)
     pts, dpts = _cone_points(arm, J, dJ)
     R = cam.R
@@ -349,19 +374,19 @@ def arm_contour(arm: ArmModel, cam: Camera, theta_rad) -> Contour:
         du = (ddv - np.outer(u, u @ ddv)) / nrm
         n, dn = _rot90(u), np.stack([-du[1], du[0]])
         normals.append((u, du, n, dn))
+        ri, dri = _stretch(rho[i], drho[i], q[i], dq[i], n, dn, exact_width)
+        rj, drj = _stretch(rho[j], drho[j], q[j], dq[j], n, dn, exact_width)
         # side +: T + ρT n → B + ρB n (outward normal rot90(B − T) = +n)
-        ends += [q[i] + rho[i] * n, q[j] + rho[j] * n]
-        dends += [dq[i] + np.outer(n, drho[i]) + rho[i] * dn,
-                  dq[j] + np.outer(n, drho[j]) + rho[j] * dn]
+        ends += [q[i] + ri * n, q[j] + rj * n]
+        dends += [dq[i] + np.outer(n, dri) + ri * dn, dq[j] + np.outer(n, drj) + rj * dn]
         # side −: B − ρB n → T − ρT n (outward normal −n)
-        ends += [q[j] - rho[j] * n, q[i] - rho[i] * n]
-        dends += [dq[j] - np.outer(n, drho[j]) - rho[j] * dn,
-                  dq[i] - np.outer(n, drho[i]) - rho[i] * dn]
+        ends += [q[j] - rj * n, q[i] - ri * n]
+        dends += [dq[j] - np.outer(n, drj) - rj * dn, dq[i] - np.outer(n, dri) - ri * dn]
     u, du, n, dn = normals[1]
     # hand tip: H + ρ n → H − ρ n (outward normal rot90(−n) = +u, beyond the tip)
-    ends += [q[4] + rho[4] * n, q[4] - rho[4] * n]
-    dends += [dq[4] + np.outer(n, drho[4]) + rho[4] * dn,
-              dq[4] - np.outer(n, drho[4]) - rho[4] * dn]
+    rh, drh = _stretch(rho[4], drho[4], q[4], dq[4], n, dn, exact_width)
+    ends += [q[4] + rh * n, q[4] - rh * n]
+    dends += [dq[4] + np.outer(n, drh) + rh * dn, dq[4] - np.outer(n, drh) - rh * dn]
     en = np.array(ends)
     den = np.array(dends)
     qd, Jd = _distort_jac(cam, en)

@@ -169,6 +169,18 @@ def joints_rest(arm: ArmModel) -> np.ndarray:
 # --------------------------------------------------------------------------
 SHIFT = 4  # cv2 sub-pixel bits
 SCALE = float(1 << SHIFT)
+#: masks are drawn without anti-aliasing on a grid SS times finer, then area-averaged:
+#: coverage is then unbiased (OpenCV's LINE_AA fill grows shapes by about a pixel)
+SS = 2
+
+
+def _to_ss(x):
+    return (np.asarray(x, float) + 0.5) * SS - 0.5
+
+
+def _down(big: np.ndarray) -> np.ndarray:
+    h, w = big.shape[0] // SS, big.shape[1] // SS
+    return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
 
 
 def _sphere_ellipses(cam: Camera, centres_m: np.ndarray, radii_m: np.ndarray):
@@ -196,13 +208,16 @@ def _sphere_ellipses(cam: Camera, centres_m: np.ndarray, radii_m: np.ndarray):
 
 
 def _draw_spheres(mask: np.ndarray, cam: Camera, centres_m, radii_m) -> None:
+    """Draw on a supersampled mask (SS·H, SS·W)."""
     ctr, ax, ang = _sphere_ellipses(cam, centres_m, radii_m)
+    ctr = _to_ss(ctr)
+    ax = ax * SS
     for (x, y), (a, b), g in zip(ctr, ax, ang):
         if not (-5000 < x < 5000 and -5000 < y < 5000):
             continue
         cv2.ellipse(mask, (int(round(x * SCALE)), int(round(y * SCALE))),
                     (max(int(round(a * SCALE)), 1), max(int(round(b * SCALE)), 1)), float(g),
-                    0, 360, 255, -1, cv2.LINE_AA, SHIFT)
+                    0, 360, 255, -1, cv2.LINE_8, SHIFT)
 
 
 def _limb(p0, p1, r0, r1, step_m=0.012):
@@ -279,13 +294,13 @@ def make_scene(arm: ArmModel, cam: Camera, *, noise: float = 2.0, loose: bool = 
         np.zeros((1, h, w, 3), np.float32)
     # the torso and head do not move: render them once
     person = bg.copy()
-    mask = np.zeros((h, w), np.uint8)
+    mask = np.zeros((h * SS, w * SS), np.uint8)
     tp, tr, neck = _torso_spheres(arm)
     _draw_spheres(mask, cam, tp, tr)
-    _composite(person, mask, SLEEVE * 0.95)
+    _composite(person, _down(mask), SLEEVE * 0.95)
     mask[:] = 0
     _draw_spheres(mask, cam, np.array([neck, neck + [0, 0, 0.15]]), np.array([0.05, 0.10]))
-    _composite(person, mask, SKIN)
+    _composite(person, _down(mask), SKIN)
     torso_mask = (np.abs(person - bg).sum(axis=2) > 1).astype(np.float32)
     return Scene(cam, arm, bg, map_x, map_y, bank, noise, loose, shadows, light_drift,
                  person, torso_mask)
@@ -327,8 +342,8 @@ def _hand_plate(cam: Camera, arm: ArmModel, J) -> np.ndarray:
 
 
 def _fill_poly(mask, pts_px):
-    p = np.round(np.asarray(pts_px) * SCALE).astype(np.int32)
-    cv2.fillConvexPoly(mask, p, 255, cv2.LINE_AA, SHIFT)
+    p = np.round(_to_ss(pts_px) * SCALE).astype(np.int32)
+    cv2.fillConvexPoly(mask, p, 255, cv2.LINE_8, SHIFT)
 
 
 def _composite(img, mask, colour):
@@ -363,7 +378,7 @@ def render_frame(scene: Scene, theta, t_s: float, *, other_arm=None, board: bool
     h, w = cam.height, cam.width
     gain = 1.0 + scene.light_drift * t_s
     img = (scene.person_bg if person else scene.background).copy()
-    mask = np.zeros((h, w), np.uint8)
+    mask = np.zeros((h * SS, w * SS), np.uint8)
     if person:
         J, sleeve, skin = _arm_parts(arm, theta, t_s, scene.loose)
         if scene.shadows:
@@ -375,35 +390,38 @@ def render_frame(scene: Scene, theta, t_s: float, *, other_arm=None, board: bool
             ok = tt > 0
             sh = cen[ok] + tt[ok, None] * L
             _draw_spheres(mask, cam, sh, rad[ok])
-            a = cv2.GaussianBlur(mask, (0, 0), 2.0 * w / 640).astype(np.float32) / 255.0
+            a = cv2.GaussianBlur(_down(mask), (0, 0), 2.0 * w / 640).astype(np.float32) / 255.0
             a *= 1 - scene.torso_mask  # the shadow falls on the table, not on the torso
-            img *= (1 - 0.45 * a)[..., None]
+            # a shadow lowers the luminance and keeps the chroma (thesis §2.2.3): subtract
+            # the same amount from B, G and R, which leaves R - Y and B - Y unchanged
+            Y = img @ np.array([0.114, 0.587, 0.299], np.float32)
+            img -= (0.45 * a * Y)[..., None]
             mask[:] = 0
         _draw_spheres(mask, cam, *sleeve)
-        _composite(img, mask, SLEEVE)
+        _composite(img, _down(mask), SLEEVE)
         mask[:] = 0
         _draw_spheres(mask, cam, *skin)
         _fill_poly(mask, _hand_plate(cam, arm, J))
-        _composite(img, mask, SKIN)
+        _composite(img, _down(mask), SKIN)
         if other_arm is not None:
             mask[:] = 0
             oS, oE, oW, oH = other_arm
             c, r = _limb(oS, oE, 0.05, 0.043)
             _draw_spheres(mask, cam, c, r)
-            _composite(img, mask, OTHER_SLEEVE)
+            _composite(img, _down(mask), OTHER_SLEEVE)
             mask[:] = 0
             c, r = _limb(oE, oW, 0.04, 0.03)
             _draw_spheres(mask, cam, c, r)
             c, r = _limb(oW, oH, 0.035, 0.025)
             _draw_spheres(mask, cam, c, r)
-            _composite(img, mask, SKIN * 0.97)
+            _composite(img, _down(mask), SKIN * 0.97)
         if board:
             mask[:] = 0
             Jc = cam.project(J)
             lo = np.nanmin(Jc, axis=0) - 60 * w / 640
             hi = np.nanmax(Jc, axis=0) + 60 * w / 640
             _fill_poly(mask, [[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
-            _composite(img, mask, BOARD)
+            _composite(img, _down(mask), BOARD)
     img *= gain
     out = cv2.remap(img, scene.map_x, scene.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if scene.noise > 0:

@@ -1,0 +1,288 @@
+"""The monocular arm tracker: segmentation, implicit measurements, implicit EKF, track state.
+
+One call of :meth:`ArmTracker.step` per frame:
+
+1. predict the state with the constant-velocity model;
+2. segment the frame and blur the silhouette (:class:`~tracker_node.segment.Segmenter`);
+3. project the predicted arm contour and lay out the implicit measurements:
+   4 samples across each boundary (5 px apart) × 5 along × 5 boundaries =
+   100, read by bilinear interpolation; the residual of sample i is
+   ``h_i = I(p_i(θ)) − Φ(−δ_i / σ)`` (the blurred silhouette minus the
+   expected blurred step at the sample's signed offset δ_i), and its exact
+   Jacobian ``∂h_i/∂θ = ∇I(p_i) · ∂p_i/∂θ``;
+4. update the implicit EKF (:mod:`tracker_node.ekf`);
+5. judge the fit: ``fit = mean(h²)`` over samples inside the image.
+
+Track state (SPEC §3 ``state``): ``init`` until the fit has been good for
+``GOOD_FRAMES`` frames after a (re-)initialisation, ``tracking``, and
+``lost`` after ``LOST_FRAMES`` consecutive frames with ``fit > lost_fit``.
+While lost, the output holds the last good estimate (SPEC §7); internally
+the filter keeps trying from its own estimate with the velocities zeroed,
+and from the known start pose ``theta0_rad`` (the thesis's keypress pose);
+whichever fits the frame better is kept, and the track is back once the fit
+is good again.  :meth:`ArmTracker.init` (the control message / CLI flag)
+restarts from the known pose.
+
+Optional (thesis §4.1): ``scales`` > 1 adds coarser rings of samples
+(across offsets × 3) while the projected boundary speed is large
+(``adaptive=True``, velocity-adaptive measurements).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.camera import Camera
+
+from .arm import ACROSS_PX, ALONG, ArmModel, arm_contour, check_shoulder_in_view, sample_points
+from .ekf import constant_velocity, predict, update_implicit
+from .segment import BackgroundModel, Segmenter, bilinear_grad
+
+#: tunables (documented in docs/tracker.md)
+Q_ACCEL = 30.0  # (rad/s²)²/Hz, white-noise angular acceleration per joint
+R_SAMPLE = 0.15 ** 2  # variance of one silhouette sample
+P0_ANGLE = 0.05 ** 2
+P0_VEL = 0.5 ** 2
+LOST_FIT = 0.10
+RECOVER_FIT = 0.05
+LOST_FRAMES = 4
+GOOD_FRAMES = 3
+THETA_DOT_MAX = 20.0  # rad/s clamp against divergence
+
+
+def _phi(x):
+    return 0.5 * (1.0 + np.vectorize(math.erf)(x / math.sqrt(2.0)))
+
+
+@dataclass
+class TrackerConfig:
+    """Q, R and the track-state thresholds (see module docstring)."""
+
+    q_accel: float = Q_ACCEL
+    r_sample: float = R_SAMPLE
+    p0_angle: float = P0_ANGLE
+    p0_vel: float = P0_VEL
+    lost_fit: float = LOST_FIT
+    recover_fit: float = RECOVER_FIT
+    lost_frames: int = LOST_FRAMES
+    good_frames: int = GOOD_FRAMES
+    iterations: int = 2  # iterated EKF: re-linearise once at the updated estimate
+    sigma_px: float = 3.0
+    k_sigma: float = 3.0
+    alpha: float = 0.02
+    across_px: tuple = tuple(ACROSS_PX)
+    along: tuple = tuple(ALONG)
+    adaptive: bool = False  # velocity-adaptive multi-scale measurements (§4.1)
+    #: outward shift of the expected edge: the 3σ test fires on pixels the arm barely
+    #: covers, which dilates the binary silhouette by up to half a pixel
+    edge_bias_px: float = 0.5
+    roi: bool = True  # segment only around the predicted arm while tracking
+    impl: str = "numba"
+
+
+@dataclass
+class TrackResult:
+    frame: int
+    theta_rad: np.ndarray
+    theta_dot_rad_s: np.ndarray
+    joints_m: np.ndarray
+    cov_diag: np.ndarray
+    state: str
+    fit: float
+    n_valid: int
+    estimate_rad: np.ndarray = field(default=None)  # the filter's own (also while lost)
+
+
+class ArmTracker:
+    """Track one arm in a sequence of YCrCb frames.
+
+    Parameters
+    ----------
+    arm : ArmModel
+    camera : Camera
+        With extrinsics (world → camera).
+    background : BackgroundModel
+    rate_hz : float
+        Frame rate of the input (the filter's time step is 1/rate_hz).
+    config : TrackerConfig, optional
+
+    Raises
+    ------
+    ValueError
+        Missing background model, a camera without extrinsics, or a background
+        model whose size differs from the camera's.
+    common.errors.InputError
+        The shoulder projects outside the image.
+    """
+
+    def __init__(self, arm: ArmModel, camera: Camera, background: BackgroundModel | None,
+                 rate_hz: float = 30.0, config: TrackerConfig | None = None):
+        if background is None:
+            raise ValueError("background model is missing: the tracker needs frames of the "
+                             "empty scene (--background)")
+        if not camera.has_extrinsics:
+            raise ValueError(f"camera {camera.id!r} has no extrinsics (rvec/tvec): the tracker "
+                             "needs the camera pose in the world frame of the arm")
+        if background.shape != (camera.height, camera.width):
+            raise ValueError(f"background model is {background.shape[1]}x{background.shape[0]}, "
+                             f"camera {camera.id!r} is {camera.width}x{camera.height}")
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        check_shoulder_in_view(arm, camera)
+        self.arm, self.cam = arm, camera
+        self.cfg = config or TrackerConfig()
+        self.dt = 1.0 / rate_hz
+        self.seg = Segmenter(background, k_sigma=self.cfg.k_sigma, alpha=self.cfg.alpha,
+                             sigma_px=self.cfg.sigma_px, impl=self.cfg.impl)
+        self.F, self.Q = constant_velocity(4, self.dt, self.cfg.q_accel)
+        self.H8 = np.zeros((0, 8))
+        self.frame_index = -1
+        self.last_silhouette = None
+        self.init()
+
+    # -- state ----------------------------------------------------------
+    def init(self, theta_rad=None) -> None:
+        """(Re)start from the known pose (the thesis's keypress)."""
+        th = self.arm.theta0_rad if theta_rad is None else np.asarray(theta_rad, float)
+        self.x = np.concatenate([th, np.zeros(4)])
+        self.P = np.diag([self.cfg.p0_angle] * 4 + [self.cfg.p0_vel] * 4)
+        self.state = "init"
+        self._good = 0
+        self._bad = 0
+        self.last_good = self.x.copy()
+        self.last_good_P = self.P.copy()
+
+    # -- measurements ---------------------------------------------------
+    def measure(self, sil: np.ndarray, theta: np.ndarray, theta_dot=None):
+        """Residuals h (S,), Jacobian C (S, 8) and the valid mask of the samples at θ."""
+        across = np.asarray(self.cfg.across_px, float)
+        if self.cfg.adaptive and theta_dot is not None:
+            # §4.1: coarser measurements where the predicted boundaries move fast
+            c0 = arm_contour(self.arm, self.cam, theta)
+            speed = np.abs(np.einsum("bekl,l->bek", c0.d_ends, theta_dot)).max() * self.dt
+            if speed > 4.0:
+                across = np.concatenate([across, 3 * across])
+        c = arm_contour(self.arm, self.cam, theta)
+        uv, duv, off = sample_points(c, self.cfg.along, across)
+        val, grad = bilinear_grad(sil, uv, self.cfg.impl)
+        ok = np.isfinite(val)
+        expected = self._expected(off)
+        h = np.where(ok, val - expected, 0.0)
+        C = np.zeros((len(h), 8))
+        C[:, :4] = np.einsum("sa,sal->sl", grad, duv)
+        C[~ok] = 0
+        return h, C, ok
+
+    def _expected(self, off):
+        key = (tuple(off), self.cfg.sigma_px, self.cfg.edge_bias_px)
+        if getattr(self, "_exp_key", None) != key:
+            self._exp_key = key
+            self._exp = _phi(-(np.asarray(off) - self.cfg.edge_bias_px) / self.cfg.sigma_px)
+        return self._exp
+
+    def _fit(self, sil, x):
+        h, _, ok = self.measure(sil, x[:4])
+        return fit_quality(h[ok])
+
+    def _update(self, sil, x0, P0):
+        """Implicit update(s) of the prior (x0, P0); returns x, P, fit, n_valid."""
+        xi, Pi = x0, P0
+        ok = None
+        for it in range(max(1, self.cfg.iterations)):
+            h, C, ok = self.measure(sil, xi[:4], xi[4:])
+            if not ok.any():
+                return x0, P0, 1.0, 0
+            R = np.full(len(h), self.cfg.r_sample)
+            xi, Pi, _ = update_implicit(x0, P0, h, C, R, None if it == 0 else xi)
+        xi[4:] = np.clip(xi[4:], -THETA_DOT_MAX, THETA_DOT_MAX)
+        return xi, Pi, self._fit(sil, xi), int(ok.sum())
+
+    def _roi(self, x, margin_px: float = 24.0):
+        c = arm_contour(self.arm, self.cam, x[:4])
+        uv, _, _ = sample_points(c, self.cfg.along, np.asarray(self.cfg.across_px) * 3)
+        lo = np.nanmin(uv, axis=0) - margin_px
+        hi = np.nanmax(uv, axis=0) + margin_px
+        return (lo[0], lo[1], hi[0] + 1, hi[1] + 1)
+
+    # -- one frame ------------------------------------------------------
+    def step(self, frame: np.ndarray) -> TrackResult:
+        """Track one YCrCb frame (H, W, 3) uint8; never raises on a bad fit.
+
+        Raises ValueError only for a frame of the wrong size or type.
+        """
+        self.frame_index += 1
+        cfg = self.cfg
+        xp, Pp = predict(self.x, self.P, self.F, self.Q)
+        roi = None
+        if self.state == "tracking" and cfg.roi:
+            try:
+                roi = self._roi(xp)
+            except ValueError:
+                roi = None
+        sil = self.seg(frame, roi)
+        self.last_silhouette = sil
+        try:
+            x, P, fit, nv = self._update(sil, xp, Pp)
+        except (ValueError, np.linalg.LinAlgError):  # arm behind the camera, singular P
+            x, P, fit, nv = xp, Pp, 1.0, 0
+        if self.state == "lost":
+            # try again from the known pose; keep whichever hypothesis fits better
+            xr = np.concatenate([self.arm.theta0_rad, np.zeros(4)])
+            Pr = np.diag([cfg.p0_angle] * 4 + [cfg.p0_vel] * 4)
+            fr = 1.0
+            try:
+                for _ in range(3):
+                    xr, Pr = predict(xr, Pr, self.F, self.Q)
+                    xr, Pr, fr, nr = self._update(sil, xr, Pr)
+            except (ValueError, np.linalg.LinAlgError):
+                fr = 1.0
+            if fr < fit:
+                x, P, fit, nv = xr, Pr, fr, nr
+            x = x.copy()
+            x[4:] = 0.0  # do not coast on velocities while lost
+        if not np.isfinite(x).all() or not np.isfinite(P).all():
+            x, P, fit = self.last_good.copy(), self.last_good_P.copy(), 1.0
+        self.x, self.P = x, P
+        good = fit <= cfg.recover_fit
+        bad = fit > cfg.lost_fit
+        self._bad = self._bad + 1 if bad else 0
+        self._good = self._good + 1 if good else 0
+        if self.state in ("init", "lost"):
+            if self._good >= cfg.good_frames:
+                self.state = "tracking"
+        elif self._bad >= cfg.lost_frames:
+            self.state = "lost"
+            # entering lost: widen the covariance so that the filter can re-acquire
+            self.P = np.diag([cfg.p0_angle * 4] * 4 + [cfg.p0_vel] * 4)
+            self.x = self.x.copy()
+            self.x[4:] = 0.0
+        if self.state != "lost" and not bad:
+            self.last_good, self.last_good_P = self.x.copy(), self.P.copy()
+        out = self.last_good if self.state == "lost" else self.x
+        Pout = self.last_good_P if self.state == "lost" else self.P
+        J = arm_joints(self.arm, out[:4])
+        return TrackResult(self.frame_index, out[:4].copy(), out[4:].copy(), J,
+                           np.diag(Pout).copy(), self.state, fit, nv, self.x[:4].copy())
+
+
+FIT_KEEP = 0.75
+
+
+def fit_quality(h: np.ndarray) -> float:
+    """Mean of the smallest ``FIT_KEEP`` of the squared residuals (1.0 when none).
+
+    Trimmed, because a correct fit still has saturated samples where the arm
+    touches the torso or crosses the other arm.
+    """
+    if len(h) == 0:
+        return 1.0
+    e = np.sort(h * h)
+    return float(e[: max(1, int(len(e) * FIT_KEEP))].mean())
+
+
+def arm_joints(arm: ArmModel, theta) -> np.ndarray:
+    from .arm import forward_kinematics
+
+    return forward_kinematics(arm, theta)[0]
