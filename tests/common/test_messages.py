@@ -267,3 +267,17 @@ def test_counters_count_gaps_per_stream():
     c.accept(decode(encode("status", "cap", 0, 0, **valid_fields("status"))))  # another stream
     c.reject(MessageError("kind", "x"))
     assert (c.accepted, c.lost, c.rejected) == (6, 2, 1)
+
+
+def test_docs_list_every_kind_and_field():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "messages.md").read_text()
+    for kind, schema in M.SCHEMAS.items():
+        assert f"### `{kind}`" in doc, kind
+        section = doc.split(f"### `{kind}`", 1)[1].split("\n### ", 1)[0]
+        for key, spec in schema.items():
+            assert f"| `{key}` |" in section, (kind, key)
+            if isinstance(spec, M.Arr):
+                row = next(ln for ln in section.splitlines() if ln.startswith(f"| `{key}` |"))
+                assert f"`{spec.dtype}`" in row, (kind, key)
