@@ -582,6 +582,9 @@ def _write_c3d(path: Path, data: MarkerData) -> None:
     missing = ~np.all(np.isfinite(xyz), axis=-1)  # (T, M)
     r = np.zeros((T, M)) if res is None else np.nan_to_num(res * 1e3, nan=0.0)
     r = np.clip(r, 0.0, C3D_MAX_RESIDUAL_MM)
+    # ezc3d truncates residual / |scale| to an integer: round to the resolution first
+    step = abs(C3D_POINT_SCALE)
+    r = np.round(r / step) * step + 0.25 * step
     r[missing] = -1.0
     c["data"]["meta_points"] = {"residuals": r.T[None].copy(),
                                 "camera_masks": np.zeros((7, M, T), dtype=bool)}

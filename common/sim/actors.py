@@ -60,7 +60,7 @@ TORSO_L = 0.52          # hip-joint line to shoulder line
 SHO_HALF_W = 0.18
 UPPER_ARM, FOREARM = 0.29, 0.26
 NECK_PIVOT = 0.08       # above the shoulder line
-STEP_WIDTH = 0.10       # lateral half distance of the footprints
+STEP_WIDTH = 0.085      # lateral half distance of the footprints
 
 # capsule names, in order; radii in CAPSULE_R
 CAPSULES = ("torso", "head", "l_upperarm", "r_upperarm", "l_forearm", "r_forearm",

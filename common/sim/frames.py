@@ -89,13 +89,13 @@ class SimFrameSource:
         rng = np.random.default_rng(p.get("seed", 0))
         actor_rng, cams_rng = rng.spawn(2)
         self.actor = make_actor(motion, p.get("seconds", 10.0), self.rate_hz, actor_rng)
-        self._rng = cams_rng.spawn(len(cal.cameras))[ci]
+        render_rng, self._drop_rng, _ = cams_rng.spawn(len(cal.cameras))[ci].spawn(3)
         self.offset_s = p.get("offset_ms", 0.0) * 1e-3
         self.exposure_s = p.get("exposure_ms", 0.0) * 1e-3
         self.drop = p.get("drop", 0.0)
         if not 0 <= self.drop < 1:
             raise InputError(f"sim:{spec}: drop must be in [0, 1)")
-        self.renderer = Renderer(self.camera, self._rng, noise_px=p.get("noise", 0.0),
+        self.renderer = Renderer(self.camera, render_rng, noise_px=p.get("noise", 0.0),
                                  exposure_s=self.exposure_s, stray=p.get("stray", 0))
         self.n_frames = self.actor.n_frames
         self.loop = bool(p.get("loop", 0))
@@ -140,7 +140,7 @@ class SimFrameSource:
             kk = k % T
             t_scene = kk / self.rate_hz + self.offset_s
             t_ns = self.t0_ns + int(round((k / self.rate_hz + self.offset_s) * 1e9))
-            if k > 0 and self.drop > 0 and self._rng.random() < self.drop:
+            if k > 0 and self.drop > 0 and self._drop_rng.random() < self.drop:
                 k += 1
                 continue
             xyz, A, B = a.at(t_scene)

@@ -192,8 +192,11 @@ def simulate(motion: str, out, *, cameras: int = 4, calibration=None, seconds: f
     cam_rngs = cams_rng.spawn(C) if hasattr(cams_rng, "spawn") else [cams_rng] * C
     try:
         for ci, cam in enumerate(cal.cameras):
-            crng = cam_rngs[ci]
-            r = Renderer(cam, crng, noise_px=noise_px, exposure_s=exposure_s, stray=stray)
+            # separate streams: images, frame drops, latencies (SimFrameSource draws the same
+            # images and drops without the latencies)
+            render_rng, drop_rng, lat_rng = cam_rngs[ci].spawn(3)
+            r = Renderer(cam, render_rng, noise_px=noise_px, exposure_s=exposure_s,
+                         stray=stray)
             det = Detector(cam.width, cam.height, threshold=threshold)
             t_dots, t_frame = topic("dots", cam.id), topic("frame", cam.id)
             writer.add_stream(t_dots)
@@ -208,7 +211,7 @@ def simulate(motion: str, out, *, cameras: int = 4, calibration=None, seconds: f
                 t_s = k / rate_hz + offsets[ci]
                 t_ns = t0_ns + int(round(t_s * 1e9))
                 off_ns = int(round(offsets[ci] * 1e9))
-                if k > 0 and drop_rate > 0 and crng.random() < drop_rate:
+                if k > 0 and drop_rate > 0 and drop_rng.random() < drop_rate:
                     pending += 1
                     n_drop += 1
                     rows.append((cam.id, k, k, t_ns, 1, off_ns, 0, 0, 0))
@@ -226,7 +229,7 @@ def simulate(motion: str, out, *, cameras: int = 4, calibration=None, seconds: f
                 nv = int((info.state == 0).sum())
                 n_vis += nv
                 n_seen += int((info.state != 3).sum())
-                t_recv = t_ns + LATENCY_NS + int(crng.exponential(LATENCY_JITTER_NS))
+                t_recv = t_ns + LATENCY_NS + int(lat_rng.exponential(LATENCY_JITTER_NS))
                 payload = encode("dots", src, seq, t_ns, cam=cam.id, frame=k, width=cam.width,
                                  height=cam.height, dots=dots, dropped=pending,
                                  trigger=0 if synchronized else -1)
