@@ -42,13 +42,16 @@ class Sender(threading.Thread):
         self.rate_hz = rate_hz
         self.stop = threading.Event()
         self.sent = 0
+        self.payloads = {f"dots/{c}": [] for c in self.pubs}
 
     def run(self):
         seq = 0
         t0 = time.monotonic()
         while not self.stop.is_set():
             for cam, p in self.pubs.items():
-                p.send(f"dots/{cam}", dots(cam, seq))
+                payload = dots(cam, seq)
+                self.payloads[f"dots/{cam}"].append(payload)
+                p.send(f"dots/{cam}", payload)
             seq += 1
             self.sent = seq
             delay = t0 + seq / self.rate_hz - time.monotonic()
@@ -174,6 +177,7 @@ def test_sigkill_loses_at_most_the_record_in_flight(tmp_path, make_studio, spawn
         assert r.rejected[t] == 0 and r.bad_records[t] == 0
         assert len(seqs) == len(recs)
         assert seqs == list(range(len(seqs))), "a recorded stream must be a gap-free prefix"
+        assert [x.payload for x in recs] == snd.payloads[t][: len(recs)]
         assert r.truncated[t] < len(recs[-1].payload) + 64  # at most one partial record
         total += len(seqs)
     # everything the recorder had reported as written before the kill reads back
