@@ -386,7 +386,14 @@ def _ends(mid: np.ndarray, d: np.ndarray, rod: float) -> np.ndarray:
 
 def _project_obs(intr, rv, tv, cam, X):
     R = _rodrigues_many(rv)
-    Xc = np.einsum("mij,mj->mi", R[cam], X) + tv[cam]
+    if len(cam) > 1 and np.all(cam[1:] >= cam[:-1]):   # sorted by camera: one matmul each
+        Xc = np.empty_like(X)
+        b = np.searchsorted(cam, np.arange(len(rv) + 1))
+        for c in range(len(rv)):
+            if b[c + 1] > b[c]:
+                Xc[b[c]:b[c + 1]] = X[b[c]:b[c + 1]] @ R[c].T + tv[c]
+    else:
+        Xc = np.einsum("mij,mj->mi", R[cam], X) + tv[cam]
     z = Xc[:, 2]
     z = np.where(np.abs(z) < 1e-9, 1e-9, z)
     x, y = Xc[:, 0] / z, Xc[:, 1] / z
@@ -433,6 +440,68 @@ def _sparsity(prob: _Problem, n_slots: int):
     cols = np.concatenate(cols)
     return coo_matrix((np.ones(len(rows), np.int8), (rows, cols)),
                       shape=(2 * M, off + 5 * n_slots)).tocsr()
+
+
+class _BlockJacobian:
+    """Sparse Jacobian of :func:`_residuals` by block finite differences.
+
+    Every residual depends on one camera and one wand position, so one
+    perturbation of parameter k of *all* cameras (or all wand positions) at
+    once gives column k of every block: 6 (+4) + 5 residual evaluations per
+    Jacobian, assembled in the pattern of :func:`_sparsity`.
+    """
+
+    def __init__(self, prob: _Problem, n_slots: int):
+        pat = _sparsity(prob, n_slots).tocoo()
+        self.shape = pat.shape
+        self.prob = prob
+        self.n_slots = n_slots
+        M = len(prob.cam)
+        C = len(prob.intr)
+        slot = -np.ones(C, int)
+        slot[prob.free_cams] = np.arange(len(prob.free_cams))
+        self.free = slot[prob.cam] >= 0
+        # rows/cols in the order data is produced below
+        obs_rows = np.stack([2 * np.arange(M), 2 * np.arange(M) + 1], axis=1)
+        rows, cols, self.groups = [], [], []
+        s = slot[prob.cam]
+        for k in range(6):
+            rows.append(obs_rows[self.free].ravel())
+            cols.append(np.repeat(6 * s[self.free] + k, 2))
+            self.groups.append(("cam", k))
+        off = 6 * len(prob.free_cams)
+        if prob.refine_intr:
+            for k in range(4):
+                rows.append(obs_rows.ravel())
+                cols.append(np.repeat(off + 4 * prob.cam + k, 2))
+                self.groups.append(("intr", k))
+            off += 4 * C
+        self.off_frames = off
+        for k in range(5):
+            rows.append(obs_rows.ravel())
+            cols.append(np.repeat(off + 5 * prob.frm + k, 2))
+            self.groups.append(("frm", k))
+        self.rows = np.concatenate(rows)
+        self.cols = np.concatenate(cols)
+
+    def __call__(self, p, prob, rv0, tv0):
+        r0 = _residuals(p, prob, rv0, tv0).reshape(-1, 2)
+        C = len(prob.intr)
+        nf = 6 * len(prob.free_cams)
+        data = []
+        for kind, k in self.groups:
+            q = p.copy()
+            if kind == "cam":
+                idx = slice(k, nf, 6)
+            elif kind == "intr":
+                idx = slice(nf + k, nf + 4 * C, 4)
+            else:
+                idx = slice(self.off_frames + k, None, 5)
+            h = 1e-7 * (1.0 + np.max(np.abs(q[idx]), initial=0.0))
+            q[idx] += h
+            dr = (_residuals(q, prob, rv0, tv0).reshape(-1, 2) - r0) / h
+            data.append((dr[self.free] if kind == "cam" else dr).ravel())
+        return coo_matrix((np.concatenate(data), (self.rows, self.cols)), shape=self.shape).tocsr()
 
 
 # ---------------------------------------------------------------------------
@@ -601,6 +670,203 @@ def coverage_fraction(uv_px: np.ndarray, width: int, height: int, grid=(8, 6)) -
     return len(set(zip(gx.tolist(), gy.tolist()))) / (grid[0] * grid[1])
 
 
+@dataclass
+class InitialPoses:
+    """Result of :func:`initial_poses` (all arrays over the C cameras and F frames).
+
+    Attributes
+    ----------
+    uv : (C, F, 2, 2) ndarray
+        Pixels with the end order made consistent across cameras; NaN = unused.
+    xy : (C, F, 2, 2) ndarray
+        The same, undistorted normalized.
+    seen : (C, F) bool ndarray
+    usable : (F,) bool ndarray
+        Whole wand seen by >= 2 cameras.
+    R, t : (C, 3, 3), (C, 3) ndarray
+        World (reference camera) -> camera, metric (scaled by the rod).
+    pairs : dict
+        (i, j) -> relative pose figures.
+    swaps : int
+        End-order swaps made.
+    """
+
+    uv: np.ndarray
+    xy: np.ndarray
+    seen: np.ndarray
+    usable: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    pairs: dict
+    swaps: int
+
+
+def _is_planar(x1: np.ndarray, x2: np.ndarray, scale: float) -> bool:
+    """Whether correspondences (N, 2) fit a homography to within ~2 px (a planar scene)."""
+    import cv2
+
+    H, _ = cv2.findHomography(x1, x2, cv2.LMEDS)
+    if H is None:
+        return False
+    h = np.c_[x1, np.ones(len(x1))] @ H.T
+    err = np.linalg.norm(h[:, :2] / h[:, 2:] - x2, axis=1)
+    return bool(np.median(err) < 2.0 * scale)
+
+
+def _resect(cameras, xy, seen, Rs, ts, done: set, scale: float) -> bool:
+    """Pose of one more camera by PnP on wand ends triangulated by the cameras in ``done``.
+
+    Used when a camera's pairwise views are degenerate for the 8-point
+    algorithm (few frames in a small region); returns whether one was added.
+    """
+    import cv2
+
+    C, F = seen.shape
+    idx = sorted(done)
+    sub_seen = seen[idx]
+    X = _triangulate_frames(np.stack([Rs[i] for i in idx]), np.stack([ts[i] for i in idx]),
+                            xy[idx], sub_seen)
+    okX = np.isfinite(X).all(axis=(1, 2))
+    best = None
+    for c in range(C):
+        if c in done:
+            continue
+        m = okX & seen[c]
+        if m.sum() >= 6 and (best is None or m.sum() > best[1]):
+            best = (c, int(m.sum()))
+    if best is None:
+        return False
+    c = best[0]
+    m = okX & seen[c]
+    obj = X[m].reshape(-1, 3)
+    img = xy[c, m].reshape(-1, 2)
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, np.eye(3), None,
+                                             reprojectionError=4.0 * scale,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None or len(inl) < 0.5 * len(obj):
+        return False
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], np.eye(3), None, rvec, tvec)
+    Rs[c] = rodrigues(rvec.ravel())
+    ts[c] = tvec.ravel()
+    done.add(c)
+    return True
+
+
+def initial_poses(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float, *,
+                  reference: int = 0, rng: np.random.Generator | None = None,
+                  progress: Callable[[str], None] | None = None) -> InitialPoses:
+    """Thesis steps 1-3: pairwise poses, consistent (rod) scales, chained to the reference.
+
+    See :func:`calibrate_wand` for the parameters and errors raised.
+    """
+    say = progress or (lambda s: None)
+    rng = np.random.default_rng(0) if rng is None else rng
+    C, F = uv_px.shape[:2]
+    ids = [c.id for c in cameras]
+    uv = order_by_height(uv_px)
+    seen = np.isfinite(uv).all(axis=(2, 3))
+    for c in range(C):
+        # coincident dots carry no order and no geometry
+        bad = seen[c] & (np.linalg.norm(uv[c, :, 0] - uv[c, :, 1], axis=1) < 1.0)
+        seen[c, bad] = False
+    uv[~seen] = np.nan
+    usable = seen.sum(0) >= 2
+    n_usable = int(usable.sum())
+    if n_usable < MIN_FRAMES:
+        raise CalibrationError(
+            f"only {n_usable} frames show the whole wand (exactly two dots) in two or more cameras; "
+            f"need at least {MIN_FRAMES}: record again, waving the wand slowly through the whole "
+            f"volume for about a minute, both bulbs visible to several cameras at once")
+    xy = _undistort_all(cameras, uv)
+    f_mean = float(np.mean([0.5 * (c.fx + c.fy) for c in cameras]))
+    scale = 1.0 / f_mean
+
+    # -- pairwise relative poses ------------------------------------------
+    counts = np.zeros((C, C), int)
+    for i in range(C):
+        for j in range(C):
+            counts[i, j] = int(np.sum(seen[i] & seen[j])) if i != j else 0
+    groups = camera_groups(counts, ids)
+    never = [ids[c] for c in range(C) if not seen[c].any()]
+    if len(groups) > 1:
+        desc = " | ".join("{" + ", ".join(g) + "}" for g in groups)
+        extra = f" (cameras that never saw the whole wand: {', '.join(never)})" if never else ""
+        raise CalibrationError(
+            f"the cameras' wand views do not connect: the groups {desc} never saw the wand together "
+            f"(fewer than {MIN_PAIR_FRAMES} common frames){extra}; record a pass where the wand is "
+            f"seen by cameras of both groups at the same time")
+    say(f"wand: {n_usable} usable frames, {C} cameras; pairwise essential matrices")
+    pairs = {}
+    planar = []
+    for i in range(C):
+        for j in range(i + 1, C):
+            m = seen[i] & seen[j]
+            if m.sum() < MIN_PAIR_FRAMES:
+                continue
+            x1 = xy[i, m].reshape(-1, 2)
+            x2 = xy[j, m].reshape(-1, 2)
+            if _is_planar(x1, x2, scale):
+                planar.append((ids[i], ids[j]))
+                continue
+            R, t, inl = relative_pose(x1, x2, scale, rng)
+            # scale by the rod: each frame's two ends triangulated in this pair
+            X1, z1, z2 = triangulate_pair(R, t, x1, x2)
+            X1 = X1.reshape(-1, 2, 3)
+            ok = inl.reshape(-1, 2).all(1) & (z1.reshape(-1, 2) > 0).all(1) & (z2.reshape(-1, 2) > 0).all(1)
+            if ok.sum() < MIN_PAIR_FRAMES // 2:
+                continue
+            L = np.linalg.norm(X1[ok, 1] - X1[ok, 0], axis=1)
+            if inl.mean() < 0.5 or np.std(L) > 0.2 * np.median(L):
+                continue  # degenerate views (e.g. wand in a small region): resection below
+            s = rod_length_m / float(np.median(L))
+            pairs[(i, j)] = dict(R=R, t=t * s, n=int(m.sum()), inliers=float(inl.mean()),
+                                 rod_rel_std=float(np.std(L) / np.median(L)))
+    # -- chain along a maximum spanning tree from the reference -------------
+    Rs = [None] * C
+    ts = [None] * C
+    Rs[reference], ts[reference] = np.eye(3), np.zeros(3)
+    done = {reference}
+    while len(done) < C:
+        best = None
+        for (i, j), pr in pairs.items():
+            if (i in done) != (j in done):
+                w = pr["n"] * pr["inliers"]
+                if best is None or w > best[0]:
+                    best = (w, i, j)
+        if best is None and _resect(cameras, xy, seen, Rs, ts, done, scale):
+            continue
+        if best is None and planar:
+            raise CalibrationError(
+                f"all wand positions seen by cameras {sorted({c for p in planar for c in p})} lie "
+                f"in one plane (their views are related by a homography): record again, moving "
+                f"the wand up and down and towards/away from the cameras too")
+        if best is None:
+            left = [ids[c] for c in range(C) if c not in done]
+            raise CalibrationError(
+                f"cameras {left} could not be related to camera {ids[reference]}: their common "
+                f"views with the others gave no consistent geometry; record more frames where they "
+                f"see the wand together with other cameras")
+        _, i, j = best
+        pr = pairs[(i, j)]
+        if i in done:   # x_j = R x_i + t
+            Rs[j] = pr["R"] @ Rs[i]
+            ts[j] = pr["R"] @ ts[i] + pr["t"]
+            done.add(j)
+        else:           # x_i = R' (x_j - t)
+            Rinv = pr["R"].T
+            Rs[i] = Rinv @ Rs[j]
+            ts[i] = Rinv @ (ts[j] - pr["t"])
+            done.add(i)
+    Rs = np.stack(Rs)
+    ts = np.stack(ts)
+
+    # -- end order consistent across cameras ------------------------------
+    swaps = _fix_order(xy, uv, Rs, ts, seen)
+    say(f"wand: initial poses chained; {swaps} end-order swaps fixed")
+    return InitialPoses(uv, xy, seen, usable, Rs, ts, pairs, swaps)
+
+
 def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float, *,
                    refine_intrinsics: bool = False, reference: int = 0,
                    progress: Callable[[str], None] | None = None,
@@ -655,93 +921,11 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
     ids = [c.id for c in cameras]
     rng = np.random.default_rng(0) if rng is None else rng
 
-    uv = order_by_height(uv_px)
-    seen = np.isfinite(uv).all(axis=(2, 3))
-    for c in range(C):
-        # coincident dots carry no order and no geometry
-        bad = seen[c] & (np.linalg.norm(uv[c, :, 0] - uv[c, :, 1], axis=1) < 1.0)
-        seen[c, bad] = False
-    uv[~seen] = np.nan
-    usable = seen.sum(0) >= 2
+    init = initial_poses(cameras, uv_px, rod_length_m, reference=reference, rng=rng, progress=say)
+    uv, xy, seen, usable, Rs, ts, pairs, swaps = (init.uv, init.xy, init.seen, init.usable, init.R,
+                                                 init.t, init.pairs, init.swaps)
     n_usable = int(usable.sum())
-    if n_usable < MIN_FRAMES:
-        raise CalibrationError(
-            f"only {n_usable} frames show the whole wand (exactly two dots) in two or more cameras; "
-            f"need at least {MIN_FRAMES}: record again, waving the wand slowly through the whole "
-            f"volume for about a minute, both bulbs visible to several cameras at once")
-    xy = _undistort_all(cameras, uv)
     f_mean = float(np.mean([0.5 * (c.fx + c.fy) for c in cameras]))
-    scale = 1.0 / f_mean
-
-    # -- pairwise relative poses ------------------------------------------
-    counts = np.zeros((C, C), int)
-    for i in range(C):
-        for j in range(C):
-            counts[i, j] = int(np.sum(seen[i] & seen[j])) if i != j else 0
-    groups = camera_groups(counts, ids)
-    never = [ids[c] for c in range(C) if not seen[c].any()]
-    if len(groups) > 1:
-        desc = " | ".join("{" + ", ".join(g) + "}" for g in groups)
-        extra = f" (cameras that never saw the whole wand: {', '.join(never)})" if never else ""
-        raise CalibrationError(
-            f"the cameras' wand views do not connect: the groups {desc} never saw the wand together "
-            f"(fewer than {MIN_PAIR_FRAMES} common frames){extra}; record a pass where the wand is "
-            f"seen by cameras of both groups at the same time")
-    say(f"wand: {n_usable} usable frames, {C} cameras; pairwise essential matrices")
-    pairs = {}
-    for i in range(C):
-        for j in range(i + 1, C):
-            m = seen[i] & seen[j]
-            if m.sum() < MIN_PAIR_FRAMES:
-                continue
-            x1 = xy[i, m].reshape(-1, 2)
-            x2 = xy[j, m].reshape(-1, 2)
-            R, t, inl = relative_pose(x1, x2, scale, rng)
-            # scale by the rod: each frame's two ends triangulated in this pair
-            X1, z1, z2 = triangulate_pair(R, t, x1, x2)
-            X1 = X1.reshape(-1, 2, 3)
-            ok = inl.reshape(-1, 2).all(1) & (z1.reshape(-1, 2) > 0).all(1) & (z2.reshape(-1, 2) > 0).all(1)
-            if ok.sum() < MIN_PAIR_FRAMES // 2:
-                continue
-            L = np.linalg.norm(X1[ok, 1] - X1[ok, 0], axis=1)
-            s = rod_length_m / float(np.median(L))
-            pairs[(i, j)] = dict(R=R, t=t * s, n=int(m.sum()), inliers=float(inl.mean()),
-                                 rod_rel_std=float(np.std(L) / np.median(L)))
-    # -- chain along a maximum spanning tree from the reference -------------
-    Rs = [None] * C
-    ts = [None] * C
-    Rs[reference], ts[reference] = np.eye(3), np.zeros(3)
-    done = {reference}
-    while len(done) < C:
-        best = None
-        for (i, j), pr in pairs.items():
-            if (i in done) != (j in done):
-                w = pr["n"] * pr["inliers"]
-                if best is None or w > best[0]:
-                    best = (w, i, j)
-        if best is None:
-            left = [ids[c] for c in range(C) if c not in done]
-            raise CalibrationError(
-                f"cameras {left} could not be related to camera {ids[reference]}: their common "
-                f"views with the others gave no consistent geometry; record more frames where they "
-                f"see the wand together with other cameras")
-        _, i, j = best
-        pr = pairs[(i, j)]
-        if i in done:   # x_j = R x_i + t
-            Rs[j] = pr["R"] @ Rs[i]
-            ts[j] = pr["R"] @ ts[i] + pr["t"]
-            done.add(j)
-        else:           # x_i = R' (x_j - t)
-            Rinv = pr["R"].T
-            Rs[i] = Rinv @ Rs[j]
-            ts[i] = Rinv @ (ts[j] - pr["t"])
-            done.add(i)
-    Rs = np.stack(Rs)
-    ts = np.stack(ts)
-
-    # -- end order consistent across cameras ------------------------------
-    swaps = _fix_order(xy, uv, Rs, ts, seen)
-    say(f"wand: initial poses chained; {swaps} end-order swaps fixed")
 
     # -- initial structure -------------------------------------------------
     X = _triangulate_frames(Rs, ts, xy, seen)
@@ -749,7 +933,13 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
     # points behind cameras mean a bad initial pose for that frame: drop those frames
     frames_all = frames
     if max_frames is not None and len(frames) > max_frames:
-        frames = frames[np.linspace(0, len(frames) - 1, max_frames).round().astype(int)]
+        # keep every frame of the cameras that saw the wand rarely, thin out the rest evenly
+        n_obs = seen[:, frames].sum(1)
+        rare = (seen[:, frames] & (n_obs < max_frames / 2)[:, None]).any(0)
+        rest = np.flatnonzero(~rare)
+        k = max(max_frames - int(rare.sum()), 0)
+        pick = rest[np.linspace(0, len(rest) - 1, k).round().astype(int)] if k and len(rest) else []
+        frames = frames[np.union1d(np.flatnonzero(rare), pick).astype(int)]
     Xf = X[frames]
     mid0 = Xf.mean(axis=1)
     d0 = Xf[:, 1] - Xf[:, 0]
@@ -775,9 +965,9 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
     say(f"wand: bundle adjustment of {C} cameras and {len(frames)} wand positions "
         f"({len(cam)} observations)")
     t0 = time.perf_counter()
-    sol = least_squares(_residuals, p0, jac_sparsity=_sparsity(prob, len(frames)),
+    sol = least_squares(_residuals, p0, jac=_BlockJacobian(prob, len(frames)),
                         args=(prob, rv0, tv0), loss="huber", f_scale=1.0, method="trf",
-                        x_scale="jac", max_nfev=60, xtol=1e-10, ftol=1e-10)
+                        x_scale="jac", max_nfev=40, xtol=1e-8, ftol=1e-7)
     rv, tv, _, mid, d = _unpack(prob, sol.x, rv0, tv0)
     # end order by consensus of all cameras: swap where the other order reprojects better
     X = _ends(mid, d, prob.rod)
@@ -809,9 +999,9 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
     p1.append(np.c_[mid, np.zeros((len(frames), 2))].ravel())
     p1 = np.concatenate(p1)
     t0 = time.perf_counter()
-    sol2 = least_squares(_residuals, p1, jac_sparsity=_sparsity(prob2, len(frames)),
+    sol2 = least_squares(_residuals, p1, jac=_BlockJacobian(prob2, len(frames)),
                          args=(prob2, rv, tv), loss="linear", method="trf", x_scale="jac",
-                         max_nfev=40, xtol=1e-12, ftol=1e-12)
+                         max_nfev=40, xtol=1e-10, ftol=1e-9)
     rv, tv, intr, mid, d = _unpack(prob2, sol2.x, rv, tv)
     err2 = np.linalg.norm(sol2.fun.reshape(-1, 2), axis=1)
     log.debug("BA pass 2: %s nfev=%d cost=%.6g", sol2.message, sol2.nfev, sol2.cost)
