@@ -96,10 +96,22 @@ def cmd_record(args) -> dict:
         summary = rec.run(stop, args.seconds, progress)
     finally:
         rec.close()
+        _term_context(1.0)
     print(f"recorded {summary['recorded']} messages in {len(summary['streams'])} streams "
           f"({summary['rejected']} rejected, {summary['lost']} lost) in {summary['seconds']:.1f} s "
           f"-> {args.out}")
     return summary
+
+
+def _term_context(timeout_s: float) -> None:
+    """Terminate the ZeroMQ context (flushing lingering messages), never waiting long."""
+    import threading
+
+    from .transport import context
+
+    th = threading.Thread(target=context().term, daemon=True)
+    th.start()
+    th.join(timeout_s)
 
 
 # --------------------------------------------------------------------------

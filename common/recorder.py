@@ -209,5 +209,5 @@ class Recorder:
         except Exception:  # never let a farewell heartbeat lose the session
             pass
         self.sub.close()
-        self.pub.close()
+        self.pub.sock.close(linger=500)  # let the farewell heartbeat leave
         self.writer.close()
