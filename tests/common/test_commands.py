@@ -226,3 +226,18 @@ def test_replay_without_studio_table_needs_config(tmp_path, run_cli):
 def test_bench_rejects_unknown_name(run_cli):
     cp = run_cli("bench", "nonsense", check=False)
     assert cp.returncode == 2 and "invalid choice" in cp.stderr
+
+
+def test_record_stops_after_seconds(tmp_path, make_studio, run_cli):
+    cfg_path = make_studio()
+    t0 = time.monotonic()
+    cp = run_cli("record", "--config", cfg_path, "--out", tmp_path / "S", "--seconds", "1",
+                 "--json", tmp_path / "r.json", timeout=60)
+    assert time.monotonic() - t0 < 30
+    s = json.loads((tmp_path / "r.json").read_text())
+    assert s["recorded"] == 0 and 1.0 <= s["seconds"] < 5 and "recorded 0 messages" in cp.stdout
+    r = SessionReader(tmp_path / "S")
+    assert r.topics == [] and r.meta["studio"]["studio"]["name"] == "test"
+    cp = run_cli("record", "--config", cfg_path, "--out", tmp_path / "S", "--seconds", "0",
+                 check=False)
+    assert cp.returncode == 2 and "--seconds" in cp.stderr
