@@ -52,13 +52,15 @@ class MatchRules:
     min_overlap: int = 3
     window: int = 30
     refine: bool = True
+    predict_m: float = 0.02  # 0 disables the attachment to predicted points
+    outlier_px: float = 0.6  # 0 disables leaving out disagreeing rays
 
     @classmethod
     def from_config(cls, sec) -> "MatchRules":
         g = lambda k, d: getattr(sec, k, d)  # noqa: E731
         return cls(sec.match_error_m, g("accept_error_m", 0.003), g("ambiguity_m", 0.010),
                    g("attach_m", 0.0035), g("min_overlap_frames", 3), g("match_window", 30),
-                   g("refine", True))
+                   g("refine", True), g("predict_m", 0.02), g("outlier_px", 0.6))
 
 
 class SegmentTable:
@@ -152,6 +154,7 @@ class Grouper:
         self.thread_of: dict[int, int] = {}
         self.members: dict[int, set] = {}
         self.point_frames: dict[int, set] = {}  # frames where a thread was a 3-D point
+        self.history: dict[int, list] = {}  # thread -> its last (frame, xyz) points
         self._next_tid = 0
         self._failed: dict[tuple, int] = {}  # pair -> frame of a definite failure
         self.counters = {"pairs_tested": 0, "pairs_linked": 0, "attached": 0, "expelled": 0}
@@ -195,6 +198,9 @@ class Grouper:
         for s in self.members[gone]:
             self.thread_of[s] = keep
         self.members[keep] |= self.members.pop(gone)
+        hg = self.history.pop(gone, None)
+        if hg and (keep not in self.history or self.history[keep][-1][0] < hg[-1][0]):
+            self.history[keep] = hg
         pg = self.point_frames.pop(gone, None)
         if pg:
             self.point_frames.setdefault(keep, set()).update(pg)
@@ -230,6 +236,47 @@ class Grouper:
         X = triangulate_nview(self.Rt, xy, mask)
         if refine:
             X = refine_nview(self.Rt, xy, X, mask, self.f)
+            if self.rules.outlier_px > 0:
+                X = self._drop_outliers(xy, mask, X)
+        return X
+
+    def reprojection_px(self, xy: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Reprojection error (C, P) in (undistorted) pixels of points X (P, 3)."""
+        p = np.einsum("cij,pj->cpi", self.Rt[:, :, :3], X) + self.Rt[:, None, :, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = p[..., :2] / p[..., 2:3]
+        return np.linalg.norm(uv - xy, axis=2) * self.f[:, None]
+
+    def _drop_outliers(self, xy, mask, X):
+        """Leave out, for this frame, a member that disagrees with the other (>= 2) rays.
+
+        A dot merged with another marker's or displaced by a stray blob still
+        belongs to its segment; it is only left out of this frame's estimate
+        when its reprojection error exceeds ``outlier_px`` and 4 times the RMS
+        of the others.
+        """
+        n = mask.sum(axis=0)
+        rows = np.flatnonzero(n >= 3)
+        if not len(rows):
+            return X
+        e = self.reprojection_px(xy[:, rows], X[rows])
+        e = np.where(mask[:, rows], e, np.nan)
+        worst = np.nanargmax(np.nan_to_num(e, nan=-1), axis=0)
+        emax = e[worst, np.arange(len(rows))]
+        # leave the worst ray out and see how far it is from the others' point
+        m2 = mask[:, rows].copy()
+        m2[worst, np.arange(len(rows))] = False
+        Xo = triangulate_nview(self.Rt, xy[:, rows], m2)
+        Xo = refine_nview(self.Rt, xy[:, rows], Xo, m2, self.f)
+        eo = self.reprojection_px(xy[:, rows], Xo)
+        e_out = eo[worst, np.arange(len(rows))]
+        rest = np.sqrt(np.nanmean(np.where(m2, eo, np.nan) ** 2, axis=0))
+        bad = (e_out > self.rules.outlier_px) & (e_out > 5 * rest)
+        if not bad.any():
+            return X
+        X = X.copy()
+        X[rows[bad]] = Xo[bad]
+        self.counters["outliers"] = self.counters.get("outliers", 0) + int(bad.sum())
         return X
 
     # -- one frame -----------------------------------------------------------
@@ -246,6 +293,7 @@ class Grouper:
         """
         r = self.rules
         merged: list = []
+        self._cur_xy = xy
         # present dots: sid -> (cam, k)
         where: dict[int, tuple[int, int]] = {}
         for c in range(self.C):
@@ -341,17 +389,32 @@ class Grouper:
             est, X, D, xyz, _ = check(est, g, refine=False)
             if rnd == 0 and not any(len(d_) == 1 for d_ in g.values()):
                 break
+        # lone dots of markers whose segments broke: attach them to the threads' predicted points
+        if r.predict_m > 0 and self.history:
+            lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
+            if lone and self._predict_attach(t, lone, where, dirs, g, set(est), merged):
+                g = groups()
+                est = [tid for tid, d in g.items() if len(d) >= 2]
+                est, X, D, xyz, _ = check(est, g, refine=False)
         # one marker reconstructed twice from disjoint camera sets: merge the two candidates
         if len(est) >= 2:
             dd = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
             np.fill_diagonal(dd, np.inf)
             changed = False
-            for i, j in zip(*np.nonzero(np.triu(dd < r.attach_m))):
+            for i, j in zip(*np.nonzero(np.triu(dd < 2 * r.match_error_m))):
                 ti, tj = est[i], est[j]
                 if ti == tj or ti not in g or tj not in g or set(g[ti]) & set(g[tj]):
                     continue
-                others_i = np.delete(dd[i], [i, j])
-                if others_i.size and others_i.min() < r.ambiguity_m:
+                others = np.concatenate([np.delete(dd[i], [i, j]), np.delete(dd[j], [i, j])])
+                if others.size and others.min() < r.ambiguity_m:
+                    continue
+                xy_ = np.full((self.C, 1, 2), np.nan)
+                dv = np.full((self.C, 1, 3), np.nan)
+                for c, s_ in list(g[ti].items()) + list(g[tj].items()):
+                    xy_[c, 0] = self._xy_of(s_, where)
+                    dv[c, 0] = dirs[c][where[s_][1]]
+                Xj = triangulate_nview(self.Rt, xy_)[0]
+                if not np.nanmax(point_ray_distance(self.centers, dv[:, 0], Xj)) < r.attach_m:
                     continue
                 if self._conflict(ti, tj):
                     continue
@@ -371,6 +434,13 @@ class Grouper:
         n_lone = sum(1 for d_ in g.values() if len(d_) == 1)
         for tid in est:
             self.point_frames.setdefault(tid, set()).add(t)
+        for p, tid in enumerate(est):
+            h = self.history.setdefault(tid, [])
+            h.append((t, xyz[p].copy()))
+            if len(h) > 3:
+                del h[0]
+        for tid in [u for u, h in self.history.items() if h[-1][0] < t - 2]:
+            del self.history[tid]
         return FrameResult(t, np.asarray(est, dtype=np.int64), xyz.reshape(-1, 3),
                            np.asarray(res, float), np.asarray(support, np.int64), merged,
                            n_dots, n_lone)
@@ -391,11 +461,22 @@ class Grouper:
         else:
             d1, d2 = d[:, 0], np.full(len(lone), np.inf)
         best = d.argmin(axis=1)
-        ok = (d1 < r.attach_m) & (d2 > r.ambiguity_m)
+        ok = (d1 < r.match_error_m) & (d2 > r.ambiguity_m)
         # per candidate and camera: the only lone dot near it
         for i in np.flatnonzero(ok):
             same = (cams == cams[i]) & (d[:, best[i]] < r.ambiguity_m)
             if same.sum() > 1:
+                ok[i] = False
+        # with the dot added, every ray must pass within attach_m of the new point
+        for i in np.flatnonzero(ok):
+            tid = est[best[i]]
+            xy_ = np.full((self.C, 1, 2), np.nan)
+            dd = np.full((self.C, 1, 3), np.nan)
+            for c, s_ in list(g[tid].items()) + [(int(cams[i]), lone[i])]:
+                xy_[c, 0] = self._xy_of(s_, where)
+                dd[c, 0] = dirs[c][where[s_][1]]
+            X = triangulate_nview(self.Rt, xy_)[0]
+            if not np.nanmax(point_ray_distance(self.centers, dd[:, 0], X)) < r.attach_m:
                 ok[i] = False
         for i in np.flatnonzero(ok):
             s = lone[i]
@@ -418,6 +499,94 @@ class Grouper:
             gd[cams[i]] = s
             g[new] = gd
             est[best[i]] = new
+
+    def predicted(self, t: int) -> tuple[list[int], np.ndarray]:
+        """Threads seen as points recently and their extrapolated positions at frame t."""
+        tids, P = [], []
+        for tid, h in self.history.items():
+            if h[-1][0] >= t or t - h[-1][0] > 2:
+                continue
+            (t2, x2) = h[-1]
+            if len(h) >= 2 and h[-2][0] == t2 - 1:
+                v = x2 - h[-2][1]
+                if len(h) >= 3 and h[-3][0] == t2 - 2:
+                    a = x2 - 2 * h[-2][1] + h[-3][1]
+                else:
+                    a = 0.0
+                k = t - t2
+                p = x2 + k * v + 0.5 * k * (k + 1) * a
+            else:
+                p = x2
+            tids.append(tid)
+            P.append(p)
+        return tids, np.array(P).reshape(-1, 3)
+
+    def _predict_attach(self, t, lone, where, dirs, g, est: set, merged) -> bool:
+        r = self.rules
+        tids, P = self.predicted(t)
+        keep = [i for i, u in enumerate(tids) if u not in est and self.members.get(u)]
+        if not keep:
+            return False
+        tids = [tids[i] for i in keep]
+        P = P[keep]
+        cams = np.array([where[s][0] for s in lone])
+        D = np.stack([dirs[where[s][0]][where[s][1]] for s in lone])
+        d = point_ray_distance(self.centers[cams][:, None, :], D[:, None, :], P[None, :, :])
+        d = np.nan_to_num(d, nan=np.inf)  # (L, Q)
+        # a lone dot already in a predicted thread counts for it at distance 0 in its camera
+        own = {s: self.thread_of[s] for s in lone}
+        col = {u: q for q, u in enumerate(tids)}
+        amb = 2 * r.predict_m
+        claims: dict[int, dict[int, int]] = {}
+        for i, s in enumerate(lone):
+            q0 = col.get(own[s])
+            if q0 is not None:
+                claims.setdefault(q0, {}).setdefault(int(cams[i]), []).append(s)
+                continue
+            row = d[i]
+            q = int(np.argmin(row))
+            if not row[q] < r.predict_m:
+                continue
+            if np.partition(row, 1)[1] < amb if row.size > 1 else False:
+                continue
+            # no other lone dot of that camera near the prediction
+            if ((cams == cams[i]) & (d[:, q] < amb)).sum() > 1:
+                continue
+            claims.setdefault(q, {}).setdefault(int(cams[i]), []).append(s)
+        linked = False
+        for q, by_cam in claims.items():
+            if any(len(v) > 1 for v in by_cam.values()) or len(by_cam) < 2:
+                continue
+            segs = [v[0] for v in by_cam.values()]
+            # the rays must meet near the prediction, and agree over their overlap
+            xy = np.full((self.C, 1, 2), np.nan)
+            dd = np.full((self.C, 1, 3), np.nan)
+            for c, (s,) in by_cam.items():
+                xy[c, 0] = self._xy_of(s, where)
+                dd[c, 0] = dirs[c][where[s][1]]
+            X = triangulate_nview(self.Rt, xy)[0]
+            if not np.linalg.norm(X - P[q]) < r.predict_m:
+                continue
+            rd = point_ray_distance(self.centers, dd[:, 0], X)
+            if not np.nanmax(rd) < r.match_error_m:
+                continue
+            if any(not self.pair_error(a, b, t)[0] < r.match_error_m
+                   for i, a in enumerate(segs) for b in segs[i + 1:]):
+                continue
+            tid = tids[q]
+            for s in segs:
+                if self.thread_of[s] == tid:
+                    continue
+                new = self._link(s, tid, merged)
+                if new >= 0:
+                    self.counters["predicted"] = self.counters.get("predicted", 0) + 1
+                    linked = True
+                    tid = new
+        return linked
+
+    def _xy_of(self, s, where):
+        c, k = where[s]
+        return self._cur_xy[c][k]
 
     def _pair(self, t, lone, where, dirs, g, merged):
         r = self.rules
