@@ -254,7 +254,7 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     """Markers (T, 18, 3) and capsules of the procedural walker (see module docstring)."""
     dt = 1.0 / rate_hz
     pos, psi, speed, srate, step_len = _plan_root(T, dt, rng, mode)
-    # --- step phase: integer at each heel strike; even = left foot ---------------
+    # --- step phase: integer at each heel strike (odd: left foot, even: right) --------
     phase = np.zeros(T)
     ph = 0.0
     closing = None  # stop: finish up to two closing steps, then hold
@@ -366,8 +366,9 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     # --- pelvis ---------------------------------------------------------------------
     vnorm = np.clip(speed / 1.2, 0.0, 1.0)
     bob = 0.022 * vnorm * 0.5 * (1 + np.cos(2 * math.pi * phase))  # lowest at heel strike
-    sway = 0.025 * np.sin(math.pi * phase) * np.clip(srate / 2.0, 0, 1)  # over the stance foot
-    yaw_osc = math.radians(6) * np.sin(math.pi * phase) * vnorm  # pelvis rotates with the legs
+    # the left foot lands when the phase crosses an odd integer, the right at even ones
+    sway = -0.025 * np.sin(math.pi * phase) * np.clip(srate / 2.0, 0, 1)  # over the stance foot
+    yaw_osc = math.radians(6) * np.cos(math.pi * phase) * vnorm  # forward hip goes forward
     pel = pos3.copy()  # the pelvis follows the root, swaying over the stance foot
     pel += sway[:, None] * left
     if upper is not None and "sway_m" in upper:
@@ -397,8 +398,8 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     knee_r = _two_link(hip_r, ankle[1], THIGH, SHANK, p_fwd - 0.1 * p_left)
     # --- arms: swing against the legs (left arm back when the left heel strikes) ------
     amp = math.radians(6) + math.radians(22) * vnorm
-    swing_l = -amp * np.cos(math.pi * phase)
-    swing_r = amp * np.cos(math.pi * phase)
+    swing_l = amp * np.cos(math.pi * phase)
+    swing_r = -amp * np.cos(math.pi * phase)
     arms = {}
     for side, sho, sw, sgn in (("l", sho_l, swing_l, 1.0), ("r", sho_r, swing_r, -1.0)):
         abd = math.radians(7)
