@@ -1,25 +1,24 @@
 """numba kernels of the dot detector (thesis B.2.2); the public wrapper is :mod:`capture_node.detect`.
 
-One fused pass over the frame: every row is scanned in chunks of :data:`CHUNK` pixels whose
-maximum (a vectorised reduction, the memory floor) is compared with a *raw* threshold
-``raw_thr = min(background) + threshold``.  A blurred value ``B = ([1 2 1]^T [1 2 1] / 16) * I``
-above ``bg + threshold`` needs at least one raw pixel of its 3x3 block above that level, so only
-the 3x3 neighbourhoods of hot raw pixels can hold a dot: they are tested, the rest of the frame is
-only read once.  Blurred values are computed on demand and cached in ``bval`` (valid where
-``bstamp == cid``), candidates are tested once (``cstamp``), plateau flood fills use ``visit``.
-The stamp arrays are (H, W) int32 owned by the caller and never cleared: ``cid`` changes on every
-call.
+One fused pass over the frame, row by row.  Each row's maximum (a vectorised reduction: the memory
+floor) is compared with a *raw* threshold ``raw_thr = floor(min(background) + threshold)``; in a
+row that exceeds it, the 8-pixel groups holding a hot pixel are found with a SWAR test on uint64
+words.  A blurred value ``B = ([1 2 1]^T [1 2 1] / 16) * I`` above ``bg + threshold`` needs a raw
+pixel of its 3x3 block above that level, so only the columns of hot groups (dilated by one pixel)
+in the row and its two neighbours can hold a dot: their blurred values are computed into a rolling
+3-row buffer and tested, the rest of the frame is read once and never blurred.
 
-Blurred values are kept as int32 in units of 1/16 DN (exact), so ties are exact and the
-tie-breaking deterministic: a pixel is a dot when its blurred value is greater than all 8
-neighbours; a connected set of equal values (8-connected plateau) with no greater neighbour is one
-dot, placed at the plateau's centroid and tested (region, mask, threshold) at its first pixel in
-raster order.
+Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
+deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
+connected set of equal values (8-connected plateau) with no greater neighbour is one dot, placed
+tested (region, mask, threshold) at its first pixel in raster order and placed by the estimator
+there when it has at most PLATEAU_REFINE_MAX pixels, else at its centroid (saturated spots).
 
-Estimator codes: 0 paraboloid (thesis: least-squares quadratic on the 3x3 block), 1 gauss
-(log-parabola through the centre row and column), 2 gauss2d (least-squares log-quadratic on the 3x3
-block), 3 precise (Gauss-Newton fit of a pixel-integrated Gaussian to the raw 7x7 block, started
-from the gauss estimate).
+Estimator codes: 0 paraboloid (thesis: least-squares quadratic on the 3x3 block), 1 logparabola
+(log-parabola through the centre row and column of the 3x3 block), 2 gauss2d (least-squares
+log-quadratic on the 3x3 block), 3 precise (weighted Gauss-Newton fit of a pixel-integrated 2-D
+Gaussian to the raw 7x7 block), 4 gauss (weighted Gauss-Newton fits of 1-D pixel-integrated
+Gaussians to the row and column sums of the raw 7x7 block); 3 and 4 start from 1.
 """
 from __future__ import annotations
 
@@ -28,12 +27,20 @@ import math
 import numpy as np
 from numba import njit
 
-CHUNK = 32
-EST_PARABOLOID, EST_GAUSS, EST_GAUSS2D, EST_PRECISE = 0, 1, 2, 3
+EST_PARABOLOID, EST_LOGPARABOLA, EST_GAUSS2D, EST_PRECISE, EST_GAUSS = 0, 1, 2, 3, 4
+MARGINAL_RADIUS = 3
+MARGINAL_ITERS = 3
 LOG_FLOOR = 0.05  # DN; background-subtracted values below it are clamped before the logarithm
 PRECISE_RADIUS = 3
 PRECISE_ITERS = 6
-MAX_PLATEAU = 4096
+MAX_PLATEAU = 1024
+#: plateaus of at most this many pixels (accidental ties of the integer blur) are refined like
+#: a strict maximum, at their first pixel; bigger ones (saturated spots) give their centroid
+PLATEAU_REFINE_MAX = 4
+
+#: index of the lowest / highest set bit of a byte (0 for 0)
+_FIRST_BIT = np.array([((b & -b).bit_length() - 1) if b else 0 for b in range(256)], np.int64)
+_LAST_BIT = np.array([(b.bit_length() - 1) if b else 0 for b in range(256)], np.int64)
 
 # out columns: u, v, peak, key (y*W + x of the detection pixel)
 OUT_COLS = 4
@@ -52,16 +59,6 @@ def _blur_at(img, y, x, H, W):
 
 
 @njit(cache=True, inline="always")
-def _B(img, bval, bstamp, cid, y, x, H, W):
-    if bstamp[y, x] == cid:
-        return bval[y, x]
-    v = _blur_at(img, y, x, H, W)
-    bval[y, x] = v
-    bstamp[y, x] = cid
-    return v
-
-
-@njit(cache=True, inline="always")
 def _bg_at(bg, y, x):
     if bg.shape[0] == 1:
         return bg[0, 0]
@@ -69,15 +66,15 @@ def _bg_at(bg, y, x):
 
 
 @njit(cache=True)
-def _half_width(img, bval, bstamp, cid, yc, xc, dy, dx, half16, max_r, H, W):
+def _half_width(img, yc, xc, dy, dx, half16, max_r, H, W):
     """Distance (in steps) from the centre to the half-maximum crossing along (dy, dx)."""
-    prev = float(_B(img, bval, bstamp, cid, yc, xc, H, W))
+    prev = float(_blur_at(img, yc, xc, H, W))
     for k in range(1, max_r + 1):
         y = yc + k * dy
         x = xc + k * dx
         if y < 0 or y >= H or x < 0 or x >= W:
             return float(k)  # the blob reaches the image border
-        f = float(_B(img, bval, bstamp, cid, y, x, H, W))
+        f = float(_blur_at(img, y, x, H, W))
         if f < half16:
             return (k - 1) + (prev - half16) / (prev - f)
         prev = f
@@ -85,7 +82,7 @@ def _half_width(img, bval, bstamp, cid, yc, xc, dy, dx, half16, max_r, H, W):
 
 
 @njit(cache=True)
-def _shape_ok(img, bval, bstamp, cid, yc, xc, bg16, peak16, max_width, max_elong, H, W):
+def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, H, W):
     half16 = bg16 + 0.5 * peak16
     max_r = int(math.ceil(max_width)) + 1
     wmin = 1e30
@@ -99,8 +96,8 @@ def _shape_ok(img, bval, bstamp, cid, yc, xc, bg16, peak16, max_width, max_elong
             dy, dx, step = 1, 1, math.sqrt(2.0)
         else:
             dy, dx, step = 1, -1, math.sqrt(2.0)
-        w = step * (_half_width(img, bval, bstamp, cid, yc, xc, dy, dx, half16, max_r, H, W)
-                    + _half_width(img, bval, bstamp, cid, yc, xc, -dy, -dx, half16, max_r, H, W))
+        w = step * (_half_width(img, yc, xc, dy, dx, half16, max_r, H, W)
+                    + _half_width(img, yc, xc, -dy, -dx, half16, max_r, H, W))
         if w < wmin:
             wmin = w
         if w > wmax:
@@ -243,11 +240,114 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, H, W):
 
 
 @njit(cache=True)
-def _refine(img, bg, bval, bstamp, cid, yc, xc, bgc, estimator, read_var, gain, H, W):
-    f = np.empty((3, 3))
+def _solve3(a, b):
+    """Solution of the 3x3 system a x = b (Cramer's rule); (ok, x0, x1, x2)."""
+    det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+           - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+           + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+    if not abs(det) > 1e-300:
+        return False, 0.0, 0.0, 0.0
+    x0 = (b[0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+          - a[0, 1] * (b[1] * a[2, 2] - a[1, 2] * b[2])
+          + a[0, 2] * (b[1] * a[2, 1] - a[1, 1] * b[2])) / det
+    x1 = (a[0, 0] * (b[1] * a[2, 2] - a[1, 2] * b[2])
+          - b[0] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+          + a[0, 2] * (a[1, 0] * b[2] - b[1] * a[2, 0])) / det
+    x2 = (a[0, 0] * (a[1, 1] * b[2] - b[1] * a[2, 1])
+          - a[0, 1] * (a[1, 0] * b[2] - b[1] * a[2, 0])
+          + b[0] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0])) / det
+    return True, x0, x1, x2
+
+
+@njit(cache=True)
+def _fit_profile(p, x0, n, u0, var0, gain, a, b):
+    """Weighted Gauss-Newton fit of A * pixel-integrated Gaussian(u, s) to a 1-D profile.
+
+    ``p[:n]`` are background-subtracted marginal sums at pixels ``x0 .. x0+n-1``; ``var0`` the
+    variance of an element without signal.  Returns u (``u0`` when the fit fails).
+    """
+    u = u0
+    s = 1.2
+    # linear amplitude start
+    num = 0.0
+    den = 0.0
+    for i in range(n):
+        g, du, ds = _int_gauss(float(x0 + i), u, s)
+        num += g * p[i]
+        den += g * g
+    if not num > 0.0:
+        return u0
+    A = num / den
+    for it in range(MARGINAL_ITERS):
+        a[:, :] = 0.0
+        b[:] = 0.0
+        for i in range(n):
+            g, du, ds = _int_gauss(float(x0 + i), u, s)
+            m = A * g
+            w = 1.0 / (var0 + (m if m > 0.0 else 0.0) / gain)
+            r = p[i] - m
+            j0 = A * du
+            j1 = g
+            j2 = A * ds
+            a[0, 0] += w * j0 * j0
+            a[0, 1] += w * j0 * j1
+            a[0, 2] += w * j0 * j2
+            a[1, 1] += w * j1 * j1
+            a[1, 2] += w * j1 * j2
+            a[2, 2] += w * j2 * j2
+            b[0] += w * j0 * r
+            b[1] += w * j1 * r
+            b[2] += w * j2 * r
+        a[1, 0] = a[0, 1]
+        a[2, 0] = a[0, 2]
+        a[2, 1] = a[1, 2]
+        ok, d0, d1, d2 = _solve3(a, b)
+        if not ok:
+            return u0
+        u += d0
+        A += d1
+        s += d2
+        if not (abs(u - u0) < 1.0 and A > 0.0 and 0.3 < s < 5.0):
+            return u0
+    return u
+
+
+@njit(cache=True)
+def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, H, W):
+    """Position from Gauss-Newton fits to the row and column sums of the raw 7x7 block.
+
+    The marginal sums of a separable spot are 1-D pixel-integrated Gaussians and carry almost
+    all the information on its position, at a fraction of the cost of a 2-D fit.
+    """
+    R = MARGINAL_RADIUS
+    y0 = max(yc - R, 0)
+    y1 = min(yc + R, H - 1)
+    x0 = max(xc - R, 0)
+    x1 = min(xc + R, W - 1)
+    nx = x1 - x0 + 1
+    ny = y1 - y0 + 1
+    px = np.zeros(2 * R + 1)
+    py = np.zeros(2 * R + 1)
+    bsum = 0.0
+    for j in range(ny):
+        for i in range(nx):
+            val = float(img[y0 + j, x0 + i]) - _bg_at(bg, y0 + j, x0 + i)
+            px[i] += val
+            py[j] += val
+            bsum += _bg_at(bg, y0 + j, x0 + i)
+    bmean = bsum / (nx * ny)
+    a = np.empty((3, 3))
+    b = np.empty(3)
+    u = _fit_profile(px, x0, nx, u0, ny * (read_var + bmean / gain), gain, a, b)
+    v = _fit_profile(py, y0, ny, v0, nx * (read_var + bmean / gain), gain, a, b)
+    return u, v
+
+
+@njit(cache=True)
+def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, H, W):
     for j in range(3):
         for i in range(3):
-            f[j, i] = _B(img, bval, bstamp, cid, yc + j - 1, xc + i - 1, H, W) / 16.0 - bgc
+            f[j, i] = _blur_at(img, yc + j - 1, xc + i - 1, H, W) / 16.0 - bgc
     if estimator == EST_PARABOLOID:
         dx, dy = _paraboloid(f)
     else:
@@ -264,34 +364,36 @@ def _refine(img, bg, bval, bstamp, cid, yc, xc, bgc, estimator, read_var, gain, 
     u = xc + dx
     v = yc + dy
     if estimator == EST_PRECISE:
-        peak = _B(img, bval, bstamp, cid, yc, xc, H, W) / 16.0 - bgc
+        peak = _blur_at(img, yc, xc, H, W) / 16.0 - bgc
         u, v = _precise_fit(img, bg, yc, xc, u, v, peak, read_var, gain, H, W)
+    elif estimator == EST_GAUSS:
+        u, v = _marginal_fit(img, bg, yc, xc, u, v, read_var, gain, H, W)
     return u, v
 
 
 @njit(cache=True)
-def _plateau(img, bval, bstamp, cid, cstamp, visit, vid, y0, x0, v16, stack, H, W):
-    """Flood-fill the 8-connected plateau of value v16 containing (y0, x0).
+def _plateau(img, y0, x0, v16, stack, visit, vid, H, W):
+    """Flood-fill the 8-connected plateau of blurred value v16 containing (y0, x0).
 
-    Returns (is_max, n, first_y, first_x, mean_y, mean_x); members are marked tested in cstamp.
-    n > MAX_PLATEAU means the plateau was too big (is_max False).
+    Members are stamped ``visit = vid``.  Returns (is_max, n, first_y, first_x, mean_y, mean_x);
+    n > stack capacity means the plateau was too big (is_max False).  Plateaus are rare
+    (saturated or flat spots), so their blurred values are recomputed.
     """
-    n = 0
-    top = 0
+    cap = stack.shape[0]
     stack[0, 0] = y0
     stack[0, 1] = x0
-    top = 1
     visit[y0, x0] = vid
+    top = 1
+    n = 0
     is_max = True
-    sy = 0.0
-    sx = 0.0
     fy = y0
     fx = x0
+    sy = 0.0
+    sx = 0.0
     while top > 0:
         top -= 1
         y = stack[top, 0]
         x = stack[top, 1]
-        cstamp[y, x] = cid
         n += 1
         sy += y
         sx += x
@@ -306,12 +408,12 @@ def _plateau(img, bval, bstamp, cid, cstamp, visit, vid, y0, x0, v16, stack, H, 
                 xx = x + dx
                 if xx < 0 or xx >= W or (dy == 0 and dx == 0):
                     continue
-                b = _B(img, bval, bstamp, cid, yy, xx, H, W)
+                b = _blur_at(img, yy, xx, H, W)
                 if b > v16:
                     is_max = False
                 elif b == v16 and visit[yy, xx] != vid:
-                    if top >= stack.shape[0]:
-                        return False, MAX_PLATEAU + 1, fy, fx, sy / n, sx / n
+                    if n + top >= cap:
+                        return False, cap + 1, fy, fx, sy / n, sx / n
                     visit[yy, xx] = vid
                     stack[top, 0] = yy
                     stack[top, 1] = xx
@@ -320,107 +422,263 @@ def _plateau(img, bval, bstamp, cid, cstamp, visit, vid, y0, x0, v16, stack, H, 
 
 
 @njit(cache=True)
-def detect_frame(img, bg, mask, use_mask, thr, raw_thr, estimator, max_width, max_elong, read_var, gain,
-                 cstamp, bval, bstamp, visit, cid, vid0, out):
-    """Detect dots in one frame.
+def _B_row(img, brow, bst, sl, r, xa, xb, H, W):
+    """Blurred row r, columns [xa, xb], into slot ``sl`` of the rolling 3-row buffer.
+
+    ``bst[sl, x] == r`` marks computed values (slots are computed by the caller: an integer
+    modulo per pixel would cost more than the blur).
+    """
+    for x in range(xa, xb + 1):
+        if bst[sl, x] != r:
+            brow[sl, x] = _blur_at(img, r, x, H, W)
+            bst[sl, x] = r
+
+
+@njit(cache=True)
+def _scan_row(row, words, y, use_words, rt, KW, runs, slot, W):
+    """Runs [xa, xb] of hot columns (> rt) of row y into runs[slot]; returns their number.
+
+    Hot pixels closer than 3 columns share a run (their dilated candidate spans touch anyway).
+    """
+    m = row[0]
+    for x in range(W):  # from 0, not 1: an aligned, vectorised reduction (the memory floor)
+        m = max(m, row[x])
+    if m <= rt:
+        return 0
+    M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+    M8 = np.uint64(0x8080808080808080)
+    GATHER = np.uint64(0x0102040810204080)
+    n = 0
+    ng = (W + 7) // 8
+    for ib in range(0, ng, 8):
+        ie = min(ib + 8, ng)
+        if use_words:
+            # SWAR: a byte b of w exceeds rt iff its high bit is set or (b & 0x7f) + 127 - rt
+            # carries into it (no carry crosses a byte: both terms are <= 127).  OR-reduced over
+            # blocks of 8 words (64 pixels) without branches, so that it vectorises.
+            acc = np.uint64(0)
+            for iw in range(ib, ie):
+                w = words[y, iw]
+                acc |= (w | ((w & M7) + KW)) & M8
+            if acc == 0:
+                continue
+        for iw in range(ib, ie):
+            if use_words:
+                w = words[y, iw]
+                h = (w | ((w & M7) + KW)) & M8
+                if h == 0:
+                    continue
+                # gather the 8 hot flags into one byte; first/last hot byte from tables (no
+                # per-pixel branches)
+                mb = ((h >> np.uint64(7)) * GATHER) >> np.uint64(56)
+                xa = iw * 8 + _FIRST_BIT[mb]
+                xb = iw * 8 + _LAST_BIT[mb]
+                if n > 0 and xa <= runs[slot, n - 1, 1] + 3:
+                    runs[slot, n - 1, 1] = xb
+                else:
+                    runs[slot, n, 0] = xa
+                    runs[slot, n, 1] = xb
+                    n += 1
+                continue
+            for x in range(iw * 8, min(iw * 8 + 8, W)):
+                if row[x] > rt:
+                    if n > 0 and x <= runs[slot, n - 1, 1] + 3:
+                        runs[slot, n - 1, 1] = x
+                    else:
+                        runs[slot, n, 0] = x
+                        runs[slot, n, 1] = x
+                        n += 1
+    return n
+
+
+@njit(cache=True)
+def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
+    """Detect dots in one frame (one fused pass, rolling row buffers).
 
     Parameters
     ----------
     img : (H, W) uint8 or uint16, C-contiguous
+    words : (H, W // 8) uint64 view of a uint8 ``img`` (used when ``use_words``)
     bg : (H, W) or (1, 1) float64 background in DN
     mask : (H, W) uint8, 0 = ignore; used when ``use_mask``
-    thr : float, DN above background of the blurred image
-    raw_thr : int, raw level a pixel must exceed to be hot (min(bg) + thr, floored)
+    params : float64 [thr, raw_thr, estimator, max_width, max_elong, read_var, gain, max_dots,
+        vid]; ``vid`` the last plateau flood id used (``visit`` stamps above it are this call's)
+    visit : (H, W) int32 plateau flood stamps, owned by the caller, never cleared
     out : (K, 4) float64 rows u, v, peak, key (storage; more maxima are counted, not stored)
 
     Returns
     -------
-    n_found, n_rejected, vid : number of accepted maxima (stored up to K), blobs rejected by shape,
-    the next plateau visit id.
+    n_found, n_rejected, vid : accepted maxima (stored up to K), blobs rejected by shape, the
+    last flood id used.
     """
     H, W = img.shape
+    thr = params[0]
+    rt = int(params[1])
+    estimator = int(params[2])
+    max_width = params[3]
+    max_elong = params[4]
+    read_var = params[5]
+    gain = params[6]
+    vid0 = int(params[8])
+    vid = vid0
     K = out.shape[0]
+    KW = np.uint64(((127 - rt) if 0 <= rt < 127 else 0) * 0x0101010101010101)
+    use_words = use_words and 0 <= rt < 127
+    maxruns = W // 2 + 2
+    runs = np.empty((3, maxruns, 2), np.int32)
+    nruns = np.zeros(3, np.int32)
+    spans = np.empty((3 * maxruns, 2), np.int32)
+    brow = np.empty((3, W), np.int32)
+    bst = np.full((3, W), -1, np.int32)
+    stack = np.empty((MAX_PLATEAU, 2), np.int32)
+    f = np.empty((3, 3))
     n_found = 0
     n_rej = 0
-    vid = vid0
-    stack = np.empty((MAX_PLATEAU, 2), np.int32)
-    rt = raw_thr
-    for y in range(H):
-        row = img[y]
-        for x0 in range(0, W, CHUNK):
-            x1 = min(x0 + CHUNK, W)
-            m = row[x0]
-            for x in range(x0 + 1, x1):
-                if row[x] > m:
-                    m = row[x]
-            if m <= rt:
+    for r in range(H + 1):
+        # scan row r (hot runs), then test the candidates of row y = r - 1
+        if r < H:
+            nruns[r % 3] = _scan_row(img[r], words, r, use_words, rt, KW, runs, r % 3, W)
+        y = r - 1
+        if y < 1 or y > H - 2:
+            continue
+        s0 = (y - 1) % 3
+        s1 = y % 3
+        s2 = (y + 1) % 3
+        n0 = nruns[s0]
+        n1 = nruns[s1]
+        n2 = nruns[s2]
+        if n0 + n1 + n2 == 0:
+            continue
+        # candidate spans: the union of the three rows' runs, dilated by one column
+        ns = 0
+        i0 = 0
+        i1 = 0
+        i2 = 0
+        while i0 < n0 or i1 < n1 or i2 < n2:
+            best = W + 10
+            which = 0
+            if i0 < n0 and runs[s0, i0, 0] < best:
+                best = runs[s0, i0, 0]
+                which = 0
+            if i1 < n1 and runs[s1, i1, 0] < best:
+                best = runs[s1, i1, 0]
+                which = 1
+            if i2 < n2 and runs[s2, i2, 0] < best:
+                best = runs[s2, i2, 0]
+                which = 2
+            if which == 0:
+                xa = runs[s0, i0, 0] - 1
+                xb = runs[s0, i0, 1] + 1
+                i0 += 1
+            elif which == 1:
+                xa = runs[s1, i1, 0] - 1
+                xb = runs[s1, i1, 1] + 1
+                i1 += 1
+            else:
+                xa = runs[s2, i2, 0] - 1
+                xb = runs[s2, i2, 1] + 1
+                i2 += 1
+            if ns > 0 and xa <= spans[ns - 1, 1] + 1:
+                if xb > spans[ns - 1, 1]:
+                    spans[ns - 1, 1] = xb
+            else:
+                spans[ns, 0] = xa
+                spans[ns, 1] = xb
+                ns += 1
+        for k in range(ns):
+            xa = max(spans[k, 0], 1)
+            xb = min(spans[k, 1], W - 2)
+            if xa > xb:
                 continue
-            for x in range(x0, x1):
-                if row[x] <= rt:
+            _B_row(img, brow, bst, s1, y, xa - 1, xb + 1, H, W)
+            done_rows = False
+            for x in range(xa, xb + 1):
+                v16 = brow[s1, x]
+                if not v16 / 16.0 - _bg_at(bg, y, x) > thr:
                     continue
-                for qy in range(y - 1, y + 2):
-                    if qy < 1 or qy > H - 2:
+                if not (v16 >= brow[s1, x - 1] and v16 >= brow[s1, x + 1]):
+                    continue
+                if not done_rows:
+                    _B_row(img, brow, bst, s0, y - 1, xa - 1, xb + 1, H, W)
+                    _B_row(img, brow, bst, s2, y + 1, xa - 1, xb + 1, H, W)
+                    done_rows = True
+                greater = False
+                tie = v16 == brow[s1, x - 1] or v16 == brow[s1, x + 1]
+                for dx in range(-1, 2):
+                    a = brow[s0, x + dx]
+                    b = brow[s2, x + dx]
+                    if a > v16 or b > v16:
+                        greater = True
+                        break
+                    if a == v16 or b == v16:
+                        tie = True
+                if greater:
+                    continue
+                if tie:
+                    # one flood per plateau per frame; one dot, reported at its first pixel in
+                    # raster order, which is the first of its pixels tested (when it is tested)
+                    if visit[y, x] > vid0:
                         continue
-                    for qx in range(x - 1, x + 2):
-                        if qx < 1 or qx > W - 2:
-                            continue
-                        if cstamp[qy, qx] == cid:
-                            continue
-                        cstamp[qy, qx] = cid
-                        v16 = _B(img, bval, bstamp, cid, qy, qx, H, W)
-                        # local maximum test with exact integer ties
-                        greater = False
-                        tie = False
-                        for dy in range(-1, 2):
-                            for dx in range(-1, 2):
-                                if dy == 0 and dx == 0:
-                                    continue
-                                b = _B(img, bval, bstamp, cid, qy + dy, qx + dx, H, W)
-                                if b > v16:
-                                    greater = True
-                                    break
-                                if b == v16:
-                                    tie = True
-                            if greater:
-                                break
-                        if greater:
-                            continue
-                        if tie:
-                            vid += 1
-                            is_max, n, fy, fx, my, mx = _plateau(img, bval, bstamp, cid, cstamp,
-                                                                 visit, vid, qy, qx, v16, stack,
-                                                                 H, W)
-                            if not is_max:
-                                continue
-                            cy, cx = fy, fx
-                        else:
-                            n = 1
-                            cy, cx = qy, qx
-                        if cy < 1 or cy > H - 2 or cx < 1 or cx > W - 2:
-                            continue
-                        if use_mask and mask[cy, cx] == 0:
-                            continue
-                        bgc = _bg_at(bg, cy, cx)
-                        peak = v16 / 16.0 - bgc
-                        if not peak > thr:
-                            continue
-                        if n > MAX_PLATEAU or not _shape_ok(img, bval, bstamp, cid, cy, cx,
-                                                            bgc * 16.0, peak * 16.0, max_width,
-                                                            max_elong, H, W):
-                            n_rej += 1
-                            continue
-                        if n == 1:
-                            u, v = _refine(img, bg, bval, bstamp, cid, cy, cx, bgc, estimator,
-                                           read_var, gain, H, W)
-                        else:
-                            u, v = mx, my
-                        if n_found < K:
-                            out[n_found, 0] = u
-                            out[n_found, 1] = v
-                            out[n_found, 2] = peak
-                            out[n_found, 3] = cy * W + cx
-                        n_found += 1
+                    vid += 1
+                    is_max, n, fy, fx, my, mx = _plateau(img, y, x, v16, stack, visit, vid, H, W)
+                    if n > MAX_PLATEAU:
+                        n_rej += 1  # too big (counted per MAX_PLATEAU-pixel piece)
+                        continue
+                    if not is_max or fy != y or fx != x:
+                        continue
+                else:
+                    n = 1
+                    my = float(y)
+                    mx = float(x)
+                if use_mask and mask[y, x] == 0:
+                    continue
+                bgc = _bg_at(bg, y, x)
+                peak = v16 / 16.0 - bgc
+                if not _shape_ok(img, y, x, bgc * 16.0, peak * 16.0, max_width, max_elong, H, W):
+                    n_rej += 1
+                    continue
+                if n <= PLATEAU_REFINE_MAX:
+                    u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, f, H, W)
+                else:
+                    u, v = mx, my
+                if n_found < K:
+                    out[n_found, 0] = u
+                    out[n_found, 1] = v
+                    out[n_found, 2] = peak
+                    out[n_found, 3] = y * W + x
+                n_found += 1
     return n_found, n_rej, vid
+
+
+@njit(cache=True)
+def detect_select(img, words, use_words, bg, mask, use_mask, params, visit, out):
+    """:func:`detect_frame`, then the ``max_dots`` brightest in raster order as (N, 3) float32.
+
+    Returns (dots, overflow, rejected, found, vid).
+    """
+    max_dots = int(params[7])
+    n, rej, vid = detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out)
+    stored = min(n, out.shape[0])
+    rows = out[:stored]
+    order = np.argsort(rows[:, 3], kind="mergesort")
+    keep_n = min(stored, max_dots)
+    if stored > max_dots:
+        # brightest max_dots, ties broken by raster order (stable sort of the raster-ordered rows)
+        neg = np.empty(stored)
+        for i in range(stored):
+            neg[i] = -rows[order[i], 2]
+        b = np.argsort(neg, kind="mergesort")[:max_dots]
+        b.sort()
+        sel = order[b]
+    else:
+        sel = order
+    dots = np.empty((keep_n, 3), np.float32)
+    for i in range(keep_n):
+        r = sel[i]
+        dots[i, 0] = rows[r, 0]
+        dots[i, 1] = rows[r, 1]
+        dots[i, 2] = rows[r, 2]
+    return dots, n - keep_n, rej, n, vid
 
 
 @njit(cache=True)
@@ -431,6 +689,5 @@ def frame_max(img):
     for y in range(H):
         row = img[y]
         for x in range(W):
-            if row[x] > m:
-                m = row[x]
+            m = max(m, row[x])
     return m

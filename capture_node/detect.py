@@ -9,8 +9,9 @@ Definition
 ----------
 ``B = (k^T k) * I / 16`` with ``k = [1 2 1]`` (edge pixels replicated).  A dot is a pixel
 (row ``y``, column ``x``, ``1 <= y <= H-2``, ``1 <= x <= W-2``) whose ``B`` is greater than that of
-its 8 neighbours, or an 8-connected plateau of equal ``B`` with no greater neighbour (one dot at
-the plateau centroid, tested at its first pixel in raster order), with ``B - bg > threshold``,
+its 8 neighbours, or an 8-connected plateau of equal ``B`` with no greater neighbour (one dot,
+tested at its first pixel in raster order and refined there when the plateau has at most 4
+pixels — accidental ties of the integer blur — else placed at the plateau centroid), with ``B - bg > threshold``,
 inside the mask, and whose blob passes the shape test: the full width at half maximum of ``B``
 along the rows, columns and both diagonals is at most ``max_width_px`` and the largest over the
 smallest of those widths at most ``max_elongation``.  Rejected blobs are counted in
@@ -23,11 +24,13 @@ pixel in source units (DN).  Rows are sorted in raster order of the dot pixel.  
 :attr:`Detector.overflow`.
 
 Estimators (``estimator=``): ``"paraboloid"`` — the thesis's least-squares quadratic on the 3x3
-block of ``B``; ``"gauss"`` (default) — log-parabola through the centre row and column of the
-3x3 block of ``B`` (exact for a sampled Gaussian); ``"gauss2d"`` — least-squares quadratic of
-``log(B - bg)`` on the 3x3 block; ``"precise"`` — weighted Gauss-Newton fit of a pixel-integrated
-Gaussian (free amplitude and width, known background) to the raw 7x7 block, started from
-``"gauss"``.  Their measured bias, pixel locking and noise are in docs/capture.md.
+block of ``B``; ``"logparabola"`` — log-parabola through the centre row and column of the 3x3 block
+of ``B`` (exact for a sampled Gaussian); ``"gauss2d"`` — least-squares quadratic of ``log(B - bg)``
+on the 3x3 block; ``"gauss"`` (default) — weighted Gauss-Newton fits of a 1-D pixel-integrated
+Gaussian (free amplitude and width) to the row and column sums of the raw 7x7 block, started from
+``"logparabola"``; ``"precise"`` — weighted Gauss-Newton fit of a pixel-integrated 2-D Gaussian
+(free amplitude and width, known background) to the raw 7x7 block, started from
+``"logparabola"``.  Their measured bias, pixel locking and noise are in docs/capture.md.
 """
 from __future__ import annotations
 
@@ -35,7 +38,7 @@ import math
 
 import numpy as np
 
-ESTIMATORS = {"paraboloid": 0, "gauss": 1, "gauss2d": 2, "precise": 3}
+ESTIMATORS = {"paraboloid": 0, "logparabola": 1, "gauss2d": 2, "precise": 3, "gauss": 4}
 DEFAULT_MAX_WIDTH_PX = 12.0
 DEFAULT_MAX_ELONGATION = 3.0
 #: automatic threshold: AUTO_K standard deviations of the blurred background noise, at least AUTO_MIN_DN
@@ -192,17 +195,16 @@ class Detector:
         self._auto_bg = self._bg is None
         self._mask, self._use_mask = _prepare_mask(mask, self.width, self.height)
         shape = (self.height, self.width)
-        self._cstamp = np.zeros(shape, np.int32)
-        self._bstamp = np.zeros(shape, np.int32)
         self._visit = np.zeros(shape, np.int32)
-        self._bval = np.zeros(shape, np.int32)
         self._out = np.zeros((max(_STORE_FACTOR * self.max_dots, 1024), 4), np.float64)
-        self._cid = 0
-        self._vid = 0
+        self._params = np.zeros(9, np.float64)
+        self._params[2:8] = (ESTIMATORS[estimator], self.max_width_px, self.max_elongation,
+                             self.read_var, self.gain, self.max_dots)
         self._frames = 0
         self.overflow = 0
         self.last_rejected = 0
         self.last_found = 0
+        self._nowords = np.zeros((1, 1), np.uint64)
 
     def set_mask(self, mask) -> None:
         """Replace the region-of-interest mask (None = whole frame)."""
@@ -232,24 +234,24 @@ class Detector:
         if (self._auto_bg or self._auto_thr) and self._frames % BACKGROUND_EVERY == 0:
             self._update_background(frame)
         self._frames += 1
-        self._cid += 1
-        if self._cid >= 2**31 - 2 or self._vid >= 2**31 - 2 * self.width * self.height:
-            for a in (self._cstamp, self._bstamp, self._visit):
-                a[:] = 0
-            self._cid, self._vid = 1, 0
-        thr = self.threshold_level
-        raw_thr = int(math.floor(self.background_level + thr))
-        n, rej, self._vid = self._k.detect_frame(
-            frame, self._bg, self._mask, self._use_mask, thr, raw_thr,
-            ESTIMATORS[self.estimator], self.max_width_px, self.max_elongation, self.read_var,
-            self.gain, self._cstamp, self._bval, self._bstamp, self._visit, self._cid, self._vid,
+        p = self._params
+        if p[8] >= 2**31 - 2 * self.width * self.height:
+            self._visit[:] = 0
+            p[8] = 0
+        p[0] = self.threshold_level
+        p[1] = math.floor(self.background_level + self.threshold_level)
+        if frame.dtype == np.uint8 and self.width % 8 == 0:
+            words, use_words = frame.view(np.uint64), True
+        else:
+            words, use_words = self._nowords, False
+        dots, over, rej, n, vid = self._k.detect_select(
+            frame, words, use_words, self._bg, self._mask, self._use_mask, p, self._visit,
             self._out)
-        stored = min(n, self._out.shape[0])
-        rows, over = _select(self._out[:stored], self.max_dots)
-        self.overflow = over + (n - stored)
-        self.last_rejected = int(rej)
-        self.last_found = int(n)
-        return np.ascontiguousarray(rows[:, :3], dtype=np.float32)
+        p[8] = vid
+        self.overflow = over
+        self.last_rejected = rej
+        self.last_found = n
+        return dots
 
     __call__ = detect
 
@@ -387,6 +389,49 @@ def precise_fit_reference(img, bg, yc, xc, u0, v0, amp0, read_var=4.0, gain=1.0)
     return u, v
 
 
+def _fit_profile_ref(p, x0, u0, var0, gain):
+    from ._kernels import MARGINAL_ITERS
+
+    xs = x0 + np.arange(p.size, dtype=np.float64)
+    u, s = u0, 1.2
+    g, _, _ = _int_gauss_ref(xs, u, s)
+    num, den = float((g * p).sum()), float((g * g).sum())
+    if not num > 0:
+        return u0
+    A = num / den
+    for _ in range(MARGINAL_ITERS):
+        g, du, ds = _int_gauss_ref(xs, u, s)
+        m = A * g
+        w = 1.0 / (var0 + np.maximum(m, 0.0) / gain)
+        J = np.stack([A * du, g, A * ds], axis=1)
+        a = (J * w[:, None]).T @ J
+        det = np.linalg.det(a)
+        if not abs(det) > 1e-300:
+            return u0
+        d = np.linalg.solve(a, J.T @ (w * (p - m)))
+        u, A, s = u + d[0], A + d[1], s + d[2]
+        if not (abs(u - u0) < 1.0 and A > 0 and 0.3 < s < 5.0):
+            return u0
+    return u
+
+
+def marginal_fit_reference(img, bg, yc, xc, u0, v0, read_var=4.0, gain=1.0):
+    """numpy twin of the kernel's fits to the row and column sums of the raw 7x7 block."""
+    from ._kernels import MARGINAL_RADIUS as R
+
+    H, W = img.shape
+    y0, y1 = max(yc - R, 0), min(yc + R, H - 1)
+    x0, x1 = max(xc - R, 0), min(xc + R, W - 1)
+    blk_bg = (bg[y0:y1 + 1, x0:x1 + 1] if bg.shape != (1, 1)
+              else np.full((y1 - y0 + 1, x1 - x0 + 1), bg[0, 0]))
+    blk = img[y0:y1 + 1, x0:x1 + 1].astype(np.float64) - blk_bg
+    bmean = float(blk_bg.mean())
+    ny, nx = blk.shape
+    u = _fit_profile_ref(blk.sum(axis=0), x0, u0, ny * (read_var + bmean / gain), gain)
+    v = _fit_profile_ref(blk.sum(axis=1), y0, v0, nx * (read_var + bmean / gain), gain)
+    return u, v
+
+
 def detect_reference(frame: np.ndarray, threshold: float, background, estimator: str = "gauss",
                      mask=None, max_dots: int = 256, max_width_px: float = DEFAULT_MAX_WIDTH_PX,
                      max_elongation: float = DEFAULT_MAX_ELONGATION, read_noise_dn: float = 2.0,
@@ -420,7 +465,7 @@ def detect_reference(frame: np.ndarray, threshold: float, background, estimator:
         cands.append((int(y), int(x), 1, float(y), float(x)))
     # plateaus: weak maxima with an equal neighbour; flood fill each once
     seen = np.zeros((H, W), bool)
-    from ._kernels import MAX_PLATEAU
+    from ._kernels import MAX_PLATEAU, PLATEAU_REFINE_MAX
 
     for y0, x0 in zip(*np.nonzero(ge & ~gt)):
         if seen[y0, x0]:
@@ -457,7 +502,7 @@ def detect_reference(frame: np.ndarray, threshold: float, background, estimator:
                                                 max_elongation):
             rejected += 1
             continue
-        if n == 1:
+        if n <= PLATEAU_REFINE_MAX:
             strict.append((y, x, bgc, pk))
         else:
             rows.append((mx, my, pk, y * W + x))
@@ -469,12 +514,15 @@ def detect_reference(frame: np.ndarray, threshold: float, background, estimator:
         for j in range(3):
             for i in range(3):
                 f[:, j, i] = B16[ys + j - 1, xs + i - 1] / 16.0 - bgs
-        off = refine_offsets(f, "gauss" if estimator == "precise" else estimator)
+        off = refine_offsets(f, "logparabola" if estimator in ("precise", "gauss") else estimator)
         for k, (y, x, bgc, pk) in enumerate(strict):
             u, v = x + off[k, 0], y + off[k, 1]
             if estimator == "precise":
                 u, v = precise_fit_reference(frame, bg, y, x, u, v, pk,
                                              float(read_noise_dn) ** 2, float(gain_dn_per_e))
+            elif estimator == "gauss":
+                u, v = marginal_fit_reference(frame, bg, y, x, u, v,
+                                              float(read_noise_dn) ** 2, float(gain_dn_per_e))
             rows.append((u, v, pk, y * W + x))
     arr = np.array(rows, dtype=np.float64).reshape(-1, 4)
     arr, over = _select(arr, int(max_dots))

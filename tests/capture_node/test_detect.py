@@ -1,0 +1,151 @@
+"""Dot detector: numba kernel against the numpy reference, tie-breaking, caps, rejection, accuracy."""
+import numpy as np
+import pytest
+
+from capture_node import spots
+from capture_node.detect import ESTIMATORS, Detector, detect_reference
+
+
+def _random_frame(rng, shape, n, dtype=np.uint8, plateaus=True):
+    img, uv, pk = spots.render(shape, n, rng, dtype=dtype)
+    if plateaus:
+        # saturated square and a U-shaped plateau; flat lamp-like blob
+        y, x = shape[0] // 3, shape[1] // 3
+        img[y:y + 4, x:x + 4] = np.iinfo(dtype).max
+        return img
+    return img
+
+
+@pytest.mark.parametrize("estimator", sorted(ESTIMATORS))
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_kernel_matches_reference(estimator, dtype):
+    rng = np.random.default_rng(11)
+    for shape, n in (((60, 80), 6), ((97, 131), 12)):
+        for _ in range(3):
+            img = _random_frame(rng, shape, n, dtype)
+            H, W = shape
+            for thr in (6.0, 25.0):
+                d = Detector(W, H, threshold=thr, background=8.0, estimator=estimator)
+                got = d.detect(img)
+                ref, over, rej = detect_reference(img, thr, 8.0, estimator=estimator,
+                                                  return_counts=True)
+                assert got.shape == ref.shape
+                np.testing.assert_allclose(got, ref, atol=2e-4)
+                assert d.overflow == over and d.last_rejected == rej
+
+
+def test_kernel_matches_reference_pure_noise_low_threshold():
+    """Many maxima, many ties: uniform noise with a threshold near the background."""
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 12, (64, 96)).astype(np.uint8)
+    d = Detector(96, 64, threshold=0.5, background=4.0, max_dots=4096, estimator="logparabola")
+    got = d.detect(img)
+    ref = detect_reference(img, 0.5, 4.0, estimator="logparabola", max_dots=4096)
+    assert len(got) > 50
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
+def test_background_image_and_mask_match_reference():
+    rng = np.random.default_rng(5)
+    img, uv, _ = spots.render((80, 120), 8, rng)
+    bg = np.full((80, 120), 8.0)
+    bg[:, 60:] = 12.0
+    mask = np.ones((80, 120), np.uint8)
+    mask[:, :30] = 0
+    d = Detector(120, 80, threshold=20.0, background=bg, mask=mask)
+    got = d.detect(img)
+    ref = detect_reference(img, 20.0, bg, mask=mask)
+    np.testing.assert_allclose(got, ref, atol=2e-4)
+    assert (got[:, 0] >= 29).all()
+    n_masked = int((uv[:, 0] < 29.5).sum())
+    assert len(got) == 8 - n_masked
+
+
+def test_plateau_yields_one_dot():
+    img = np.full((40, 40), 8, np.uint8)
+    img[10:16, 10:16] = 250  # saturated square: a plateau in the blurred image
+    # U-shaped plateau: two arms whose tops are both "first" in their neighbourhoods
+    img[25:32, 20] = 200
+    img[25:32, 26] = 200
+    img[31, 20:27] = 200
+    d = Detector(40, 40, threshold=20, background=8.0, max_width_px=30, max_elongation=10)
+    dots = d.detect(img)
+    ref = detect_reference(img, 20, 8.0, max_width_px=30, max_elongation=10)
+    np.testing.assert_allclose(dots, ref, atol=1e-5)
+    near_sq = np.hypot(dots[:, 0] - 12.5, dots[:, 1] - 12.5) < 2
+    assert near_sq.sum() == 1
+    np.testing.assert_allclose(dots[near_sq][0, :2], [12.5, 12.5], atol=1e-6)
+
+
+def test_two_pixel_tie_is_refined_not_snapped():
+    """An accidental tie of the integer blur must not move the dot to the tie's centroid."""
+    img = np.full((21, 21), 8, np.uint8)
+    img[9:12, 9:13] = [[40, 90, 90, 40], [90, 200, 200, 90], [40, 90, 90, 40]]
+    dots = Detector(21, 21, threshold=10, background=8.0).detect(img)
+    assert len(dots) == 1
+    np.testing.assert_allclose(dots[0, :2], [10.5, 10.0], atol=0.02)
+
+
+def test_max_dots_cap_and_overflow():
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 60, (120, 160)).astype(np.uint8)
+    d = Detector(160, 120, threshold=1.0, background=20.0, max_dots=50)
+    dots = d.detect(img)
+    assert len(dots) == 50
+    assert d.overflow > 100
+    full = Detector(160, 120, threshold=1.0, background=20.0, max_dots=100000).detect(img)
+    assert d.overflow == len(full) - 50
+    # the brightest are kept
+    assert dots[:, 2].min() >= np.sort(full[:, 2])[-50] - 1e-6
+
+
+def test_rejects_big_and_elongated_blobs():
+    shape = (80, 120)
+    big = spots.spot_expectation(shape, [[30, 40]], [150], sigma_px=6.0)
+    streak = spots.spot_expectation(shape, [[80 + k * 0.5, 40] for k in range(24)], [60],
+                                    sigma_px=1.0)
+    good = spots.spot_expectation(shape, [[100, 20]], [150]) - 8.0
+    img = np.clip(np.rint(big + streak - 8.0 + good), 0, 255).astype(np.uint8)
+    d = Detector(120, 80, threshold=15, background=8.0)
+    dots = d.detect(img)
+    assert len(dots) == 1
+    np.testing.assert_allclose(dots[0, :2], [100, 20], atol=0.05)
+    assert d.last_rejected >= 2
+
+
+def test_bad_frames_raise_value_error():
+    d = Detector(64, 48)
+    with pytest.raises(ValueError, match="shape"):
+        d.detect(np.zeros((40, 64), np.uint8))
+    with pytest.raises(ValueError, match="dtype"):
+        d.detect(np.zeros((48, 64), np.float32))
+    with pytest.raises(ValueError, match="grayscale"):
+        d.detect(np.zeros((48, 64, 3), np.uint8))
+    with pytest.raises(ValueError, match="estimator"):
+        Detector(64, 48, estimator="nope")
+
+
+def test_accuracy_and_false_positives():
+    """Default estimator near the Cramer-Rao bound, all spots found, none on noise frames."""
+    rng = np.random.default_rng(2)
+    d = Detector(320, 240)  # automatic background and threshold
+    errs, crb2, found, total = [], [], 0, 0
+    for _ in range(25):
+        img, uv, peaks = spots.render((240, 320), 30, rng)
+        dots = d.detect(img)
+        dist = np.linalg.norm(dots[:, None, :2] - uv[None], axis=2)
+        j = dist.argmin(axis=0)
+        ok = dist[j, np.arange(len(uv))] < 1.0
+        found += int(ok.sum())
+        total += len(uv)
+        assert len(dots) == len(uv)
+        errs.append(dots[j[ok], :2] - uv[ok])
+        crb2 += [spots.cramer_rao_px(p, n_phase=4) ** 2 for p in peaks[ok]]
+    assert found == total
+    e = np.concatenate(errs)
+    rms = np.sqrt((e ** 2).mean(axis=0))
+    crb = np.sqrt(np.mean(crb2))
+    assert (rms < 1.25 * crb).all(), (rms, crb)
+    for _ in range(10):
+        noise = spots.add_noise(np.full((240, 320), spots.BACKGROUND_DN), rng)
+        assert len(d.detect(noise)) == 0
