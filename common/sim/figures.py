@@ -123,9 +123,21 @@ def frame_png(session, cam: str, index: int, path) -> dict:
     state = truth["state"][ci, index]
     stretched = 255.0 * (img.astype(float) / 255.0) ** 0.35
     h, w = img.shape
-    fig, ax = plt.subplots(figsize=(w / 80, h / 80 + 0.4), dpi=80)
+    fig, (ax, axz) = plt.subplots(1, 2, figsize=(2 * w / 80, h / 80 + 0.6), dpi=80)
     ax.imshow(stretched, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
     ok = np.isfinite(uv[:, 0])
+    # zoom on the actor, raw values (no stretch): the spots as the detector sees them
+    if ok.any():
+        x0, y0 = np.floor(np.nanmin(uv[ok], axis=0) - 25).astype(int)
+        x1, y1 = np.ceil(np.nanmax(uv[ok], axis=0) + 25).astype(int)
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        axz.imshow(img[y0:y1, x0:x1], cmap="magma", vmin=0, vmax=255, interpolation="nearest",
+                   extent=(x0 - 0.5, x1 - 0.5, y1 - 0.5, y0 - 0.5))
+        axz.scatter(uv[ok, 0], uv[ok, 1], s=160, facecolors="none", edgecolors="cyan", lw=0.6)
+        axz.set_title(f"zoom, raw DN (peak {int(img[y0:y1, x0:x1].max())} DN, background "
+                      f"{np.median(img):.0f} DN)", fontsize=9)
+        ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="cyan", lw=0.6))
+    axz.set_axis_off()
     ax.scatter(uv[ok, 0], uv[ok, 1], s=90, facecolors="none", edgecolors="tab:green", lw=0.8,
                label="true bulb (visible)")
     if dots is not None and len(dots):
