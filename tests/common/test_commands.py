@@ -241,3 +241,17 @@ def test_record_stops_after_seconds(tmp_path, make_studio, run_cli):
     cp = run_cli("record", "--config", cfg_path, "--out", tmp_path / "S", "--seconds", "0",
                  check=False)
     assert cp.returncode == 2 and "--seconds" in cp.stderr
+
+
+@pytest.mark.parametrize("session", SESSIONS, ids=lambda p: p.name)
+def test_committed_sessions_pass_the_shared_dots_checker(session):
+    import subprocess
+    import sys
+
+    tool = Path(__file__).resolve().parents[2] / ".." / "shared" / "tools" / "check_dots_stream.py"
+    if not tool.is_file():
+        pytest.skip(f"{tool} is absent")
+    for cam in ("cam1", "cam2", "cam3", "cam4"):
+        cp = subprocess.run([sys.executable, tool, "--camera", cam, session], capture_output=True,
+                            text=True, timeout=60)
+        assert cp.returncode == 0 and "0 violation(s)" in cp.stdout, cp.stdout + cp.stderr
