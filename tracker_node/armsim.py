@@ -139,9 +139,13 @@ def _hand_path(traj: str, t: np.ndarray, rest: np.ndarray) -> np.ndarray:
         s = min_jerk(tau)
         out = targets[k] + s[:, None] * (targets[k + 1] - targets[k])
     elif traj == "wave":
-        up = rest + np.array([-0.15, -0.05, 0.25])
+        # hand lifted off the table, waving side to side across the view
+        up = rest + np.array([-0.05, 0.0, 0.08])
         s = min_jerk(tt / 1.0)
-        y = np.where(tt > 1.0, 0.15 * np.sin(2 * np.pi * 1.5 * (tt - 1.0)), 0.0)
+        # the amplitude grows over the first second (no velocity step), then 30 cm
+        # peak to peak at 1.5 Hz: up to 1.4 m/s and 13 m/s² at the hand
+        amp = 0.15 * min_jerk((tt - 1.0) / 1.0)
+        y = np.where(tt > 1.0, amp * np.sin(2 * np.pi * 1.5 * (tt - 1.0)), 0.0)
         out = rest + s[:, None] * (up - rest)
         out[:, 1] += y
     else:
@@ -158,6 +162,10 @@ def trajectory(arm: ArmModel, traj: str, t_s: np.ndarray) -> np.ndarray:
         cur = solve_ik(arm, h, cur, ref=arm.theta0_rad, iters=20)
         th[i] = cur
     return th
+
+
+def joints_rest_default() -> np.ndarray:
+    return forward_kinematics(default_arm(), REST_POSE)[0][3]
 
 
 def joints_rest(arm: ArmModel) -> np.ndarray:

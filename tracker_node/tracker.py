@@ -45,8 +45,8 @@ Q_ACCEL = 30.0  # (rad/s²)²/Hz, white-noise angular acceleration per joint
 R_SAMPLE = 0.15 ** 2  # variance of one silhouette sample
 P0_ANGLE = 0.05 ** 2
 P0_VEL = 0.5 ** 2
-LOST_FIT = 0.10
-RECOVER_FIT = 0.05
+LOST_FIT = 0.03
+RECOVER_FIT = 0.008
 LOST_FRAMES = 4
 GOOD_FRAMES = 3
 THETA_DOT_MAX = 20.0  # rad/s clamp against divergence
@@ -199,7 +199,7 @@ class ArmTracker:
         xi[4:] = np.clip(xi[4:], -THETA_DOT_MAX, THETA_DOT_MAX)
         return xi, Pi, self._fit(sil, xi), int(ok.sum())
 
-    def _roi(self, x, margin_px: float = 24.0):
+    def _roi(self, x, margin_px: float = 40.0):
         c = arm_contour(self.arm, self.cam, x[:4])
         uv, _, _ = sample_points(c, self.cfg.along, np.asarray(self.cfg.across_px) * 3)
         lo = np.nanmin(uv, axis=0) - margin_px
