@@ -7,7 +7,8 @@ Rows (SPEC §2 bench format):
   ``msgpack.packb``/``unpackb`` of the same map without validation, same run.
 - ``replay``: a 4-camera session (60 s at 60 Hz; 10 s with ``--quick``) written
   with :class:`common.sessions.SessionWriter`, replayed at max speed with
-  :func:`common.sessions.replay_records` through real TCP PUB sockets to a SUB
+  :func:`common.sessions.replay_records` through the XPUB sockets of ``lumocap
+  replay`` (:class:`common.commands.ReplayPublisher`, real TCP) to a SUB
   socket in this process; ``per_s`` is messages received per second, the
   baseline is reading the same records from disk without sending them.
 - the simulator's render-rate rows, from ``common.sim.bench`` when it exists.
@@ -87,9 +88,9 @@ def write_bench_session(path, cameras: int = 4, seconds: float = 60.0, rate_hz: 
 
 
 def bench_replay(quick: bool) -> list[dict]:
-    from .commands import wait_for_subscribers
+    from .commands import ReplayPublisher, wait_for_replay_subscribers
     from .sessions import SessionReader, replay_records
-    from .transport import Publisher, Subscriber, free_port
+    from .transport import Subscriber, free_port
 
     seconds = 10.0 if quick else 60.0
     with tempfile.TemporaryDirectory(prefix="lumocap-bench-") as tmp:
@@ -101,10 +102,10 @@ def bench_replay(quick: bool) -> list[dict]:
         n_read = sum(1 for _ in reader.records())
         read_s = time.perf_counter() - t0
         eps = {f"dots/cam{c + 1}": f"tcp://127.0.0.1:{free_port()}" for c in range(4)}
-        pubs = {t: Publisher(ep, hwm=0) for t, ep in eps.items()}
+        pubs = {t: ReplayPublisher(ep) for t, ep in eps.items()}
         sub = Subscriber(list(eps.values()), ("dots/",))
         try:
-            wait_for_subscribers(list(pubs.values()), 5.0)
+            wait_for_replay_subscribers(list(pubs.values()), 5.0)
             got = 0
             sent = [0]
             done = threading.Event()
@@ -133,11 +134,11 @@ def bench_replay(quick: bool) -> list[dict]:
         finally:
             sub.close()
             for p in pubs.values():
-                p.close()
+                p.sock.close(0)
     print(f"bench spine: replayed {sent[0]} records, received {got} in {elapsed:.2f} s",
           file=sys.stderr, flush=True)
     row = {"bench": "spine", "case": f"replay 4 cams x {seconds:.0f} s n=40",
-           "impl": "replay_records -> zmq tcp PUB -> SUB, max speed",
+           "impl": "replay_records -> XPUB (lumocap replay's) -> tcp -> SUB, max speed",
            "ms": elapsed / max(got, 1) * 1e3, "per_s": got / elapsed if elapsed > 0 else 0.0,
            "sent": sent[0], "received": got, "records": n}
     return [with_speedup(row, "SessionReader.records (disk only)", read_s / max(n_read, 1) * 1e3)]

@@ -186,11 +186,84 @@ def wait_for_subscribers(pubs, timeout_s: float, settle_s: float = 0.3) -> bool:
     return not pending
 
 
-def cmd_replay(args) -> dict:
+class ReplayPublisher:
+    """A bound XPUB socket that never drops and never balloons.
+
+    ``XPUB_NODROP`` makes a full queue (``hwm`` messages) push back on the
+    sender instead of dropping; a subscriber that stops reading for
+    ``send_timeout_ms`` costs that message (counted in ``dropped``), so a
+    stuck peer cannot hang the replay.  The subscriptions arriving on the
+    XPUB socket tell exactly when a subscriber has joined (slow joiner).
+    """
+
+    def __init__(self, endpoint: str, bind: str | None = None, hwm: int = 2000,
+                 send_timeout_ms: int = 10000):
+        import zmq
+
+        from .transport import context
+
+        self.endpoint = endpoint
+        self.sock = context().socket(zmq.XPUB)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.SNDHWM, hwm)
+        self.sock.setsockopt(zmq.XPUB_NODROP, 1)
+        self.sock.setsockopt(zmq.SNDTIMEO, send_timeout_ms)
+        try:
+            self.sock.bind(bind or endpoint)
+        except zmq.ZMQError as e:
+            self.sock.close(0)
+            raise OSError(f"cannot bind {bind or endpoint}: {e}") from None
+        self.sent = 0
+        self.dropped = 0
+        self.subscriptions = 0
+
+    def poll_subscriptions(self) -> int:
+        """Read the subscription messages waiting; returns how many subscribe frames came."""
+        import zmq
+
+        n = 0
+        while True:
+            try:
+                msg = self.sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            if msg[:1] == b"\x01":
+                n += 1
+        self.subscriptions += n
+        return n
+
+    def send(self, topic: str, payload: bytes) -> None:
+        import zmq
+
+        try:
+            self.sock.send_multipart([topic.encode(), payload], copy=False)
+            self.sent += 1
+        except zmq.Again:
+            self.dropped += 1
+
+
+def wait_for_replay_subscribers(pubs: list[ReplayPublisher], timeout_s: float) -> bool:
+    """Wait until every publisher has received at least one subscription."""
     import zmq
 
+    poller = zmq.Poller()
+    for p in pubs:
+        poller.register(p.sock, zmq.POLLIN)
+    t_end = time.monotonic() + timeout_s
+    while True:
+        for p in pubs:
+            p.poll_subscriptions()
+        if all(p.subscriptions for p in pubs):
+            return True
+        left = t_end - time.monotonic()
+        if left <= 0:
+            return False
+        poller.poll(min(50, left * 1000))
+
+
+def cmd_replay(args) -> dict:
     from .sessions import SessionReader, replay_records
-    from .transport import Publisher, context, install_signal_handlers
+    from .transport import context, install_signal_handlers
 
     speed = parse_speed(args.speed)
     reader = SessionReader(args.session)
@@ -212,17 +285,18 @@ def cmd_replay(args) -> dict:
               file=sys.stderr)
     if not routes:
         raise InputError(f"session {args.session}: nothing to replay (streams {reader.topics})")
-    pubs: dict[str, Publisher] = {}
+    pubs: dict[str, ReplayPublisher] = {}
     try:
         for ep, bind in sorted(set(routes.values())):
             try:
-                pubs[ep] = Publisher(ep, bind=bind, hwm=0)  # replay never drops: it can wait
+                pubs[ep] = ReplayPublisher(ep, bind=bind)
             except OSError as e:
                 raise InputError(f"replay: {e}") from None
-        joined = wait_for_subscribers(list(pubs.values()), args.wait)
+        joined = wait_for_replay_subscribers(list(pubs.values()), args.wait)
         if not joined:
-            print(f"replay: not every endpoint had a subscriber after {args.wait} s; starting "
-                  "anyway", file=sys.stderr)
+            lonely = [ep for ep, p in pubs.items() if not p.subscriptions]
+            print(f"replay: no subscriber on {lonely} after {args.wait} s; starting anyway",
+                  file=sys.stderr)
         stop = install_signal_handlers()
         by_topic = {t: pubs[routes[t][0]] for t in routes}
         counts = dict.fromkeys(routes, 0)
@@ -242,14 +316,17 @@ def cmd_replay(args) -> dict:
     t1 = time.monotonic()
     context().term()  # returns once the queued messages have left (or the linger ran out)
     drain = time.monotonic() - t1
-    summary = {"session": str(args.session), "sent": n, "seconds": round(elapsed, 3),
-               "drain_s": round(drain, 3), "per_s": n / elapsed if elapsed > 0 else None,
+    dropped = sum(p.dropped for p in pubs.values())
+    summary = {"session": str(args.session), "sent": n - dropped, "dropped": dropped,
+               "seconds": round(elapsed, 3), "drain_s": round(drain, 3),
+               "per_s": n / elapsed if elapsed > 0 else None,
                "speed": "max" if speed is None else speed, "subscribers_joined": joined,
                "streams": counts, "skipped": skipped,
                "truncated_bytes": {k: v for k, v in reader.truncated.items() if v},
                "bad_records": {k: v for k, v in reader.bad_records.items() if v}}
     rate = f"{n / elapsed:.0f} msg/s" if elapsed > 0 else ""
-    print(f"replayed {n} messages from {len(routes)} streams in {elapsed:.2f} s {rate}")
+    print(f"replayed {n - dropped} messages from {len(routes)} streams in {elapsed:.2f} s {rate}"
+          + (f" ({dropped} dropped: a subscriber stopped reading)" if dropped else ""))
     return summary
 
 

@@ -255,3 +255,55 @@ def test_committed_sessions_pass_the_shared_dots_checker(session):
         cp = subprocess.run([sys.executable, tool, "--camera", cam, session], capture_output=True,
                             text=True, timeout=60)
         assert cp.returncode == 0 and "0 violation(s)" in cp.stdout, cp.stdout + cp.stderr
+
+
+def test_replay_publisher_pushes_back_instead_of_dropping(endpoint):
+    """A slow subscriber: max-speed replay waits (bounded queue) and loses nothing."""
+    from common.commands import ReplayPublisher, wait_for_replay_subscribers
+
+    ep = endpoint()
+    pub = ReplayPublisher(ep, hwm=20)
+    sub = Subscriber(ep, hwm=20)
+    n, size = 400, 64_000  # 25 MB: far more than the queues and socket buffers hold
+    finished = []
+    try:
+        assert wait_for_replay_subscribers([pub], 10)
+
+        def produce():
+            for i in range(n):
+                pub.send("dots/cam1", i.to_bytes(4, "little") * (size // 4))
+            finished.append(time.monotonic())
+
+        th = threading.Thread(target=produce, daemon=True)
+        th.start()
+        time.sleep(0.5)  # the subscriber is not reading yet
+        t_read = time.monotonic()
+        got = []
+        t_end = time.monotonic() + 30
+        while len(got) < n and time.monotonic() < t_end:
+            r = sub.recv(100)
+            if r is not None:
+                got.append(int.from_bytes(r[1][:4], "little"))
+        th.join(10)
+        assert got == list(range(n)) and pub.dropped == 0 and pub.sent == n
+        assert finished and finished[0] > t_read  # the sender was held back, not buffering all
+    finally:
+        sub.close()
+        pub.sock.close(0)
+
+
+def test_replay_publisher_gives_up_on_a_stuck_subscriber(endpoint):
+    from common.commands import ReplayPublisher, wait_for_replay_subscribers
+
+    ep = endpoint()
+    pub = ReplayPublisher(ep, hwm=5, send_timeout_ms=100)
+    sub = Subscriber(ep, hwm=5)  # never reads
+    try:
+        assert wait_for_replay_subscribers([pub], 10)
+        t0 = time.monotonic()
+        while pub.dropped == 0 and time.monotonic() - t0 < 20:
+            pub.send("dots/cam1", b"x" * 100_000)
+        assert pub.dropped >= 1 and time.monotonic() - t0 < 20
+    finally:
+        sub.close()
+        pub.sock.close(0)
