@@ -87,6 +87,20 @@ class ReconstructSection:
     segment_second_fast_px: float = 6.0
     match_error_m: float = 0.007
     start_pose: str = "auto"  # auto | standing | t-pose
+    # reconstruction details (docs/reconstruction.md)
+    accept_error_m: float = 0.003
+    ambiguity_m: float = 0.010
+    attach_m: float = 0.0035
+    min_overlap_frames: int = 3
+    match_window: int = 30
+    refine: bool = True
+    predict_m: float = 0.02
+    outlier_px: float = 0.6
+    jump_m: float = 0.04
+    triple_views: bool = True
+    segment_accel: bool = True
+    segment_slow: bool = True
+    interpolate: str = "auto"  # auto | on | off: 2-D tracks to studio time (unsynchronized)
 
 
 @dataclass(frozen=True)

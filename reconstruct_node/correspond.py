@@ -34,6 +34,7 @@ Letters: C cameras, P points reconstructed in a frame.
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,14 +54,21 @@ class MatchRules:
     window: int = 30
     refine: bool = True
     predict_m: float = 0.02  # 0 disables the attachment to predicted points
+    local_window: int = 5
+    jump_m: float = 0.04  # a point this far from its thread's prediction loses its newest ray
+    triple: bool = True  # link lone dots of 3 cameras whose rays meet in one frame
     outlier_px: float = 0.6  # 0 disables leaving out disagreeing rays
 
     @classmethod
     def from_config(cls, sec) -> "MatchRules":
-        g = lambda k, d: getattr(sec, k, d)  # noqa: E731
-        return cls(sec.match_error_m, g("accept_error_m", 0.003), g("ambiguity_m", 0.010),
-                   g("attach_m", 0.0035), g("min_overlap_frames", 3), g("match_window", 30),
-                   g("refine", True), g("predict_m", 0.02), g("outlier_px", 0.6))
+        """Rules of a :class:`common.config.ReconstructSection` (missing keys: defaults)."""
+        names = {"match_error_m": "match_error_m", "accept_error_m": "accept_m",
+                 "ambiguity_m": "ambiguity_m", "attach_m": "attach_m",
+                 "min_overlap_frames": "min_overlap", "match_window": "window",
+                 "refine": "refine", "predict_m": "predict_m", "outlier_px": "outlier_px",
+                 "jump_m": "jump_m", "triple_views": "triple"}
+        kw = {f: getattr(sec, k) for k, f in names.items() if hasattr(sec, k)}
+        return cls(**kw)
 
 
 class SegmentTable:
@@ -155,6 +163,7 @@ class Grouper:
         self.members: dict[int, set] = {}
         self.point_frames: dict[int, set] = {}  # frames where a thread was a 3-D point
         self.history: dict[int, list] = {}  # thread -> its last (frame, xyz) points
+        self.debug = False  # print rejected jumps
         self._next_tid = 0
         self._failed: dict[tuple, int] = {}  # pair -> frame of a definite failure
         self.counters = {"pairs_tested": 0, "pairs_linked": 0, "attached": 0, "expelled": 0}
@@ -219,10 +228,11 @@ class Grouper:
         return self._merge(target_tid, own, merged)
 
     # -- geometry ------------------------------------------------------------
-    def pair_error(self, sa: int, sb: int, t: int) -> tuple[float, float, int]:
+    def pair_error(self, sa: int, sb: int, t: int, w: int | None = None
+                   ) -> tuple[float, float, int]:
         """(max, mean, overlap frames) of the two-ray error of segments sa, sb around frame t."""
         tab = self.table
-        w = self.rules.window
+        w = self.rules.window if w is None else w
         a = max(tab.t0[sa], tab.t0[sb], t - w)
         b = min(tab.t1(sa), tab.t1(sb), t + w)
         if b < a:
@@ -342,7 +352,19 @@ class Grouper:
                     + self.Rt[:, None, 2, 3]
                 dist = np.where(mask & (depth <= 0), np.inf, dist)
                 bad = np.nan_to_num(np.where(mask, dist, 0.0), nan=np.inf) > r.match_error_m
-                rows = np.flatnonzero(bad.any(axis=0))
+                badrow = bad.any(axis=0)
+                jump = np.zeros(len(tids), bool)
+                if r.jump_m > 0 and pred:
+                    for p, tid in enumerate(tids):
+                        q = pred.get(tid)
+                        if q is None or t - max(self.table.t0[s_] for s_ in g[tid].values()) > 3:
+                            continue  # only a recently joined ray is suspect
+                        if not np.linalg.norm(xyz[p] - q) < r.jump_m:
+                            jump[p] = True
+                            if self.debug:
+                                print("jump", t, tid, np.linalg.norm(xyz[p] - q), dict(g[tid]),
+                                      self.history.get(tid))
+                rows = np.flatnonzero(badrow | jump)
                 if not len(rows):
                     return tids, X, D, xyz, dist
                 keep = []
@@ -351,7 +373,11 @@ class Grouper:
                         keep.append(tids[p])
                         continue
                     d = g[tids[p]]
-                    if len(d) == 2:
+                    if len(d) == 2 or (jump[p] and not badrow[p]):
+                        young = max(d.values(), key=lambda s_: self.table.t0[s_])
+                        if jump[p]:
+                            self.counters["jumps"] = self.counters.get("jumps", 0) + 1
+                    elif len(d) == 2:
                         s1, s2 = d.values()
                         young = s1 if self.table.t0[s1] >= self.table.t0[s2] else s2
                     else:
@@ -372,6 +398,10 @@ class Grouper:
             dist = point_ray_distance(self.centers[:, None, :], D, xyz[None])
             return tids, X, D, xyz, dist
 
+        ptids, ppos = self.predicted(t)
+        pred = {u: x for u, x in zip(ptids, ppos)
+                if len(self.history[u]) >= 2 and self.history[u][-1][0] == t - 1
+                and self.history[u][-2][0] == t - 2}
         g = groups()
         est = [tid for tid, d in g.items() if len(d) >= 2]
         est, X, D, xyz, _ = check(est, g, refine=False)
@@ -389,6 +419,13 @@ class Grouper:
             est, X, D, xyz, _ = check(est, g, refine=False)
             if rnd == 0 and not any(len(d_) == 1 for d_ in g.values()):
                 break
+        # lone dots seen by three or more cameras whose rays meet: a point in one frame
+        if r.triple:
+            lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
+            if len(lone) >= 3 and self._triples(t, lone, where, dirs, merged):
+                g = groups()
+                est = [tid for tid, d in g.items() if len(d) >= 2]
+                est, X, D, xyz, _ = check(est, g, refine=False)
         # lone dots of markers whose segments broke: attach them to the threads' predicted points
         if r.predict_m > 0 and self.history:
             lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
@@ -588,6 +625,69 @@ class Grouper:
         c, k = where[s]
         return self._cur_xy[c][k]
 
+    def _triples(self, t, lone, where, dirs, merged) -> bool:
+        """Link lone dots of three cameras whose rays meet within ``attach_m``, uniquely.
+
+        An extension of the thesis, for markers so fast that their 2-D
+        segments last one frame: three rays meeting at one point are not a
+        coincidence (Fig. B.4's ambiguity needs just two cameras).
+        """
+        r = self.rules
+        by_cam: dict[int, list[int]] = {}
+        for s in lone:
+            by_cam.setdefault(where[s][0], []).append(s)
+        cams = sorted(by_cam)
+        if len(cams) < 3:
+            return False
+        found = []  # (max ray distance, (sa, sb, sc))
+        loose = []
+        for ca, cb, cc in itertools.combinations(cams, 3):
+            A, B, Cc = by_cam[ca], by_cam[cb], by_cam[cc]
+            DA = np.stack([dirs[ca][where[s][1]] for s in A])
+            DB = np.stack([dirs[cb][where[s][1]] for s in B])
+            e = two_ray_error(self.centers[ca], DA[:, None], self.centers[cb], DB[None])
+            for i, j in zip(*np.nonzero(e < r.ambiguity_m)):
+                for k, sc in enumerate(Cc):
+                    xy_ = np.full((self.C, 1, 2), np.nan)
+                    dv = np.full((self.C, 1, 3), np.nan)
+                    for c, s_ in ((ca, A[i]), (cb, B[j]), (cc, sc)):
+                        xy_[c, 0] = self._xy_of(s_, where)
+                        dv[c, 0] = dirs[c][where[s_][1]]
+                    X = triangulate_nview(self.Rt, xy_)[0]
+                    dm = np.nanmax(point_ray_distance(self.centers, dv[:, 0], X))
+                    depth = (self.Rt[:, 2, :3] @ X + self.Rt[:, 2, 3])[[ca, cb, cc]]
+                    if not (depth > 0).all():
+                        continue
+                    if dm < r.attach_m:
+                        found.append((dm, (A[i], B[j], sc)))
+                    if dm < r.ambiguity_m:
+                        loose.append((A[i], B[j], sc))
+        if not found:
+            return False
+        uses: dict[int, int] = {}
+        for tri in loose:
+            for s in tri:
+                uses[s] = uses.get(s, 0) + 1
+        linked = False
+        taken: set = set()
+        for dm, tri in sorted(found):
+            if any(uses[s] > 1 or s in taken for s in tri):
+                continue
+            # a fourth camera's lone dot on the same point joins later through the attach step
+            tid = self.thread_of[tri[0]]
+            ok = True
+            for s in tri[1:]:
+                new = self._link(s, tid, merged)
+                if new < 0:
+                    ok = False
+                    break
+                tid = new
+            if ok:
+                taken.update(tri)
+                linked = True
+                self.counters["triples"] = self.counters.get("triples", 0) + 1
+        return linked
+
     def _pair(self, t, lone, where, dirs, g, merged):
         r = self.rules
         by_cam: dict[int, list[int]] = {}
@@ -613,8 +713,12 @@ class Grouper:
                     self.counters["pairs_tested"] += 1
                     emax, emean, n = self.pair_error(A[i], B[j], t)
                     if emax >= r.match_error_m:
-                        self._failed[key] = t
-                        continue
+                        # a segment may be spoilt far from t (a blob merging with another):
+                        # judge by a short window around t, then, without caching the failure
+                        emax, emean, n = self.pair_error(A[i], B[j], t, r.local_window)
+                        if emax >= r.match_error_m:
+                            self._failed[key] = t
+                            continue
                     if n >= r.min_overlap:
                         mean[i, j] = emean
                 for i, j in self._safe_pairs(mean):

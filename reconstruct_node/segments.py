@@ -13,7 +13,11 @@ stage trusts the segments:
 * the second-nearest dot must be farther than ``second_px`` (2 px) or
   ``second_pos_px`` (6 px);
 * the nearest dot must be claimed by one segment only; otherwise none of the
-  claimants continues.
+  claimants continues;
+* extension (``slow``): a new segment also continues when its nearest dot is
+  within ``near_px`` and the second-nearest is farther than ``2 * second_px``,
+  so that a static marker next to another (a toe by its ankle in stance) is
+  tracked at all.
 
 A segment that fails any test ends; dots left unclaimed start new segments.
 
@@ -35,6 +39,7 @@ class SegmentRules:
     second_px: float = 2.0
     second_pos_px: float = 6.0
     accel: bool = True  # constant-acceleration prediction for segments of >= 3 dots
+    slow: bool = True  # let near-static new segments continue next to a close neighbour
 
     def __post_init__(self) -> None:
         for k in ("near_px", "near_pos_px", "second_px", "second_pos_px"):
@@ -45,7 +50,8 @@ class SegmentRules:
     def from_config(cls, sec) -> "SegmentRules":
         """Rules of a :class:`common.config.ReconstructSection`."""
         return cls(sec.segment_near_px, sec.segment_near_fast_px, sec.segment_second_px,
-                   sec.segment_second_fast_px, getattr(sec, "segment_accel", True))
+                   sec.segment_second_fast_px, getattr(sec, "segment_accel", True),
+                   getattr(sec, "segment_slow", True))
 
 
 def match_dots(pred_px: np.ndarray, has_vel: np.ndarray, uv_px: np.ndarray,
@@ -81,6 +87,10 @@ def match_dots(pred_px: np.ndarray, has_vel: np.ndarray, uv_px: np.ndarray,
     near = np.where(has_vel, rules.near_px, rules.near_pos_px)
     second = np.where(has_vel, rules.second_px, rules.second_pos_px)
     ok = (d1 < near) & (d2 > second)
+    if rules.slow:
+        # extension: a new segment whose dot barely moved continues when the next dot is
+        # more than twice the velocity rule's second-nearest distance away
+        ok |= ~has_vel & (d1 < rules.near_px) & (d2 > 2 * rules.second_px)
     # unique claims: a dot claimed (as nearest, passing or not) by two segments goes to none
     claims = np.bincount(j[ok], minlength=N)
     ok &= claims[j] == 1
