@@ -18,14 +18,16 @@ Track state (SPEC §3 ``state``): ``init`` until the fit has been good for
 ``lost`` after ``LOST_FRAMES`` consecutive frames with ``fit > lost_fit``.
 While lost, the output holds the last good estimate (SPEC §7); internally
 the filter keeps trying from its own estimate with the velocities zeroed,
-and from the known start pose ``theta0_rad`` (the thesis's keypress pose);
-whichever fits the frame better is kept, and the track is back once the fit
+from the last good estimate and from the known start pose ``theta0_rad``
+(the thesis's keypress pose), coarse to fine; whichever fits best is kept, and the track is back once the fit
 is good again.  :meth:`ArmTracker.init` (the control message / CLI flag)
 restarts from the known pose.
 
-Optional (thesis §4.1): ``scales`` > 1 adds coarser rings of samples
-(across offsets × 3) while the projected boundary speed is large
-(``adaptive=True``, velocity-adaptive measurements).
+Multi-scale measurements (thesis §4.1): at scale 3 the samples lie 3× further
+across and read a silhouette blurred 3× more, which widens the capture range
+from about ±10 px to ±30 px.  They run coarse-to-fine while lost, and, with
+``adaptive=True``, whenever the predicted boundaries move more than
+``ADAPTIVE_PX`` per frame (velocity-adaptive measurements).
 """
 from __future__ import annotations
 
@@ -46,10 +48,12 @@ R_SAMPLE = 0.15 ** 2  # variance of one silhouette sample
 P0_ANGLE = 0.05 ** 2
 P0_VEL = 0.5 ** 2
 LOST_FIT = 0.03
-RECOVER_FIT = 0.008
+RECOVER_FIT = 0.006
 LOST_FRAMES = 4
 GOOD_FRAMES = 3
 THETA_DOT_MAX = 20.0  # rad/s clamp against divergence
+COARSE = 3  # scale of the coarse measurements (offsets and blur × 3)
+ADAPTIVE_PX = 6.0  # predicted boundary motion per frame above which coarse ones are added
 
 
 def _phi(x):
@@ -155,49 +159,68 @@ class ArmTracker:
         self.last_good_P = self.P.copy()
 
     # -- measurements ---------------------------------------------------
-    def measure(self, sil: np.ndarray, theta: np.ndarray, theta_dot=None):
-        """Residuals h (S,), Jacobian C (S, 8) and the valid mask of the samples at θ."""
-        across = np.asarray(self.cfg.across_px, float)
-        if self.cfg.adaptive and theta_dot is not None:
-            # §4.1: coarser measurements where the predicted boundaries move fast
-            c0 = arm_contour(self.arm, self.cam, theta)
-            speed = np.abs(np.einsum("bekl,l->bek", c0.d_ends, theta_dot)).max() * self.dt
-            if speed > 4.0:
-                across = np.concatenate([across, 3 * across])
+    def measure(self, sil: np.ndarray, theta: np.ndarray, scale: int = 1):
+        """Residuals h (S,), Jacobian C (S, 8) and the valid mask of the samples at θ.
+
+        ``scale`` > 1 is the coarse measurement of thesis §4.1: offsets across
+        × scale on the silhouette blurred with σ × scale (see :meth:`silhouette`).
+        """
+        across = np.asarray(self.cfg.across_px, float) * scale
         c = arm_contour(self.arm, self.cam, theta)
         uv, duv, off = sample_points(c, self.cfg.along, across)
         val, grad = bilinear_grad(sil, uv, self.cfg.impl)
         ok = np.isfinite(val)
-        expected = self._expected(off)
+        expected = self._expected(off, scale)
         h = np.where(ok, val - expected, 0.0)
         C = np.zeros((len(h), 8))
         C[:, :4] = np.einsum("sa,sal->sl", grad, duv)
         C[~ok] = 0
         return h, C, ok
 
-    def _expected(self, off):
-        key = (tuple(off), self.cfg.sigma_px, self.cfg.edge_bias_px)
-        if getattr(self, "_exp_key", None) != key:
-            self._exp_key = key
-            self._exp = _phi(-(np.asarray(off) - self.cfg.edge_bias_px) / self.cfg.sigma_px)
-        return self._exp
+    def _expected(self, off, scale=1):
+        key = (scale, self.cfg.sigma_px, self.cfg.edge_bias_px, len(off))
+        cache = self.__dict__.setdefault("_exp_cache", {})
+        if key not in cache:
+            cache[key] = _phi(-(np.asarray(off) - self.cfg.edge_bias_px)
+                              / (self.cfg.sigma_px * scale))
+        return cache[key]
+
+    def silhouette(self, scale: int):
+        """The current silhouette at a measurement scale (1: the blurred one of this frame)."""
+        if scale == 1:
+            return self.last_silhouette
+        if scale not in self._coarse:
+            from .segment import blur_cv2, blur_numpy
+
+            blur = blur_numpy if self.cfg.impl == "numpy" else blur_cv2
+            self._coarse[scale] = blur(self.seg.fg, self.cfg.sigma_px * scale)
+        return self._coarse[scale]
+
+    def _image_speed_px(self, x) -> float:
+        c = arm_contour(self.arm, self.cam, x[:4])
+        return float(np.abs(np.einsum("bekl,l->bek", c.d_ends, x[4:])).max() * self.dt)
 
     def _fit(self, sil, x):
         h, _, ok = self.measure(sil, x[:4])
         return fit_quality(h[ok])
 
-    def _update(self, sil, x0, P0):
-        """Implicit update(s) of the prior (x0, P0); returns x, P, fit, n_valid."""
+    def _update(self, x0, P0, scales=None):
+        """Implicit update(s) of the prior (x0, P0), one per entry of ``scales``.
+
+        Returns x, P, fit (at scale 1), n_valid.
+        """
+        if scales is None:
+            scales = [1] * max(1, self.cfg.iterations)
         xi, Pi = x0, P0
         ok = None
-        for it in range(max(1, self.cfg.iterations)):
-            h, C, ok = self.measure(sil, xi[:4], xi[4:])
+        for it, sc in enumerate(scales):
+            h, C, ok = self.measure(self.silhouette(sc), xi[:4], sc)
             if not ok.any():
                 return x0, P0, 1.0, 0
             R = np.full(len(h), self.cfg.r_sample)
             xi, Pi, _ = update_implicit(x0, P0, h, C, R, None if it == 0 else xi)
         xi[4:] = np.clip(xi[4:], -THETA_DOT_MAX, THETA_DOT_MAX)
-        return xi, Pi, self._fit(sil, xi), int(ok.sum())
+        return xi, Pi, self._fit(self.last_silhouette, xi), int(ok.sum())
 
     def _roi(self, x, margin_px: float = 40.0):
         c = arm_contour(self.arm, self.cam, x[:4])
@@ -216,30 +239,42 @@ class ArmTracker:
         cfg = self.cfg
         xp, Pp = predict(self.x, self.P, self.F, self.Q)
         roi = None
-        if self.state == "tracking" and cfg.roi:
+        fast = False
+        if self.state == "tracking":
             try:
-                roi = self._roi(xp)
+                if cfg.roi:
+                    roi = self._roi(xp)
+                fast = cfg.adaptive and self._image_speed_px(xp) > ADAPTIVE_PX
             except ValueError:
                 roi = None
-        sil = self.seg(frame, roi)
+        sil = self.seg(frame, None if fast else roi)
         self.last_silhouette = sil
+        self._coarse = {}
+        its = max(1, cfg.iterations)
+        if self.state == "lost":
+            scales = [COARSE] * 2 + [1] * its  # coarse to fine, to re-acquire (§4.1)
+        elif fast:
+            scales = [COARSE] + [1] * its  # velocity-adaptive measurements (§4.1)
+        else:
+            scales = [1] * its
         try:
-            x, P, fit, nv = self._update(sil, xp, Pp)
+            x, P, fit, nv = self._update(xp, Pp, scales)
         except (ValueError, np.linalg.LinAlgError):  # arm behind the camera, singular P
             x, P, fit, nv = xp, Pp, 1.0, 0
         if self.state == "lost":
-            # try again from the known pose; keep whichever hypothesis fits better
-            xr = np.concatenate([self.arm.theta0_rad, np.zeros(4)])
-            Pr = np.diag([cfg.p0_angle] * 4 + [cfg.p0_vel] * 4)
-            fr = 1.0
-            try:
-                for _ in range(3):
-                    xr, Pr = predict(xr, Pr, self.F, self.Q)
-                    xr, Pr, fr, nr = self._update(sil, xr, Pr)
-            except (ValueError, np.linalg.LinAlgError):
-                fr = 1.0
-            if fr < fit:
-                x, P, fit, nv = xr, Pr, fr, nr
+            # try again from the last good estimate (the arm is usually still near it
+            # after an occlusion) and from the known pose; keep the best fitting hypothesis
+            P0 = np.diag([cfg.p0_angle * 4] * 4 + [cfg.p0_vel] * 4)
+            for start in (self.last_good[:4], self.arm.theta0_rad):
+                xr, Pr, fr = np.concatenate([start, np.zeros(4)]), P0, 1.0
+                try:
+                    for _ in range(2):
+                        xr, Pr = predict(xr, Pr, self.F, self.Q)
+                        xr, Pr, fr, nr = self._update(xr, Pr, scales)
+                except (ValueError, np.linalg.LinAlgError):
+                    fr = 1.0
+                if fr < fit:
+                    x, P, fit, nv = xr, Pr, fr, nr
             x = x.copy()
             x[4:] = 0.0  # do not coast on velocities while lost
         if not np.isfinite(x).all() or not np.isfinite(P).all():
@@ -267,7 +302,7 @@ class ArmTracker:
                            np.diag(Pout).copy(), self.state, fit, nv, self.x[:4].copy())
 
 
-FIT_KEEP = 0.75
+FIT_KEEP = 0.8
 
 
 def fit_quality(h: np.ndarray) -> float:
