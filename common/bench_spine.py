@@ -25,7 +25,7 @@ import msgpack
 import numpy as np
 
 from .bench import time_median_ms, with_speedup
-from .messages import build, decode, encode, encode_map, unpack
+from .messages import build, decode, encode
 
 
 def dots_fields(n: int = 40, seed: int = 0, frame: int = 0) -> dict:

@@ -5,7 +5,6 @@ cheap (handlers import what they need).
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 import time
