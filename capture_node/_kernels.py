@@ -29,7 +29,7 @@ from numba import njit
 
 EST_PARABOLOID, EST_LOGPARABOLA, EST_GAUSS2D, EST_PRECISE, EST_GAUSS = 0, 1, 2, 3, 4
 MARGINAL_RADIUS = 3
-MARGINAL_ITERS = 3
+MARGINAL_ITERS = 2
 LOG_FLOOR = 0.05  # DN; background-subtracted values below it are clamped before the logarithm
 PRECISE_RADIUS = 3
 PRECISE_ITERS = 6
@@ -260,7 +260,21 @@ def _solve3(a, b):
 
 
 @njit(cache=True)
-def _fit_profile(p, x0, n, u0, var0, gain, a, b):
+def _profile_model(x0, n, u, s, ev, gv, tv):
+    """erf, Gaussian and offset at the n+1 pixel edges x0-0.5 .. x0+n-0.5 (shared by the
+    neighbouring pixels: half the transcendental calls of a per-pixel evaluation)."""
+    r2s = 1.0 / (math.sqrt(2.0) * s)
+    c = 1.0 / math.sqrt(2.0 * math.pi) / s
+    for k in range(n + 1):
+        t = x0 + k - 0.5 - u
+        a = t * r2s
+        ev[k] = math.erf(a)
+        gv[k] = c * math.exp(-a * a)
+        tv[k] = t
+
+
+@njit(cache=True)
+def _fit_profile(p, x0, n, u0, var0, gain, a, b, ev, gv, tv):
     """Weighted Gauss-Newton fit of A * pixel-integrated Gaussian(u, s) to a 1-D profile.
 
     ``p[:n]`` are background-subtracted marginal sums at pixels ``x0 .. x0+n-1``; ``var0`` the
@@ -268,21 +282,25 @@ def _fit_profile(p, x0, n, u0, var0, gain, a, b):
     """
     u = u0
     s = 1.2
-    # linear amplitude start
+    _profile_model(x0, n, u, s, ev, gv, tv)
     num = 0.0
     den = 0.0
     for i in range(n):
-        g, du, ds = _int_gauss(float(x0 + i), u, s)
+        g = 0.5 * (ev[i + 1] - ev[i])
         num += g * p[i]
         den += g * g
     if not num > 0.0:
         return u0
     A = num / den
     for it in range(MARGINAL_ITERS):
+        if it > 0:
+            _profile_model(x0, n, u, s, ev, gv, tv)
         a[:, :] = 0.0
         b[:] = 0.0
         for i in range(n):
-            g, du, ds = _int_gauss(float(x0 + i), u, s)
+            g = 0.5 * (ev[i + 1] - ev[i])
+            du = -(gv[i + 1] - gv[i])
+            ds = -(gv[i + 1] * tv[i + 1] - gv[i] * tv[i]) / s
             m = A * g
             w = 1.0 / (var0 + (m if m > 0.0 else 0.0) / gain)
             r = p[i] - m
@@ -338,8 +356,11 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, H, W):
     bmean = bsum / (nx * ny)
     a = np.empty((3, 3))
     b = np.empty(3)
-    u = _fit_profile(px, x0, nx, u0, ny * (read_var + bmean / gain), gain, a, b)
-    v = _fit_profile(py, y0, ny, v0, nx * (read_var + bmean / gain), gain, a, b)
+    ev = np.empty(2 * R + 2)
+    gv = np.empty(2 * R + 2)
+    tv = np.empty(2 * R + 2)
+    u = _fit_profile(px, x0, nx, u0, ny * (read_var + bmean / gain), gain, a, b, ev, gv, tv)
+    v = _fit_profile(py, y0, ny, v0, nx * (read_var + bmean / gain), gain, a, b, ev, gv, tv)
     return u, v
 
 
