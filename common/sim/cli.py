@@ -82,6 +82,12 @@ def run(args) -> dict:
                        exposure_s=args.blur_ms * 1e-3, threshold=args.threshold,
                        rod_m=args.rod_length, triangle_m=tri)
     dots = summary.get("dots", {})
+    if "dots" not in summary:  # builtin:arm: frames only
+        print(f"lumocap simulate: {summary.get('session', args.out)}: {args.motion}, "
+              f"{summary.get('frames', '?')} frames at {summary.get('rate_hz', '?')} Hz, streams "
+              f"{', '.join(summary.get('streams', []))}, {summary.get('bytes', 0) / 1e6:.1f} MB, "
+              f"{summary.get('wall_s', '?')} s")
+        return summary
     print(f"lumocap simulate: {summary.get('session', args.out)}: {args.motion}, "
           f"{summary.get('frames', '?')} frames x {len(summary.get('cameras', [])) or 1} "
           f"camera(s), {sum(dots.values()) if isinstance(dots, dict) else dots} dots, "

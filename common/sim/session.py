@@ -156,9 +156,13 @@ def simulate(motion: str, out, *, cameras: int = 4, calibration=None, seconds: f
             from tracker_node.armsim import write_arm_session
         except ImportError as e:
             raise InputError(f"builtin:arm needs tracker_node.armsim ({e})") from None
-        summary = write_arm_session(out, seconds=seconds, rng=rng, progress=progress)
-        summary = dict(summary)
+        # the arm camera runs at its own rate (the tracker's 30 Hz), whatever rate_hz says
+        summary = dict(write_arm_session(out, seconds=seconds, rng=rng, progress=progress))
         summary.setdefault("motion", motion)
+        summary.setdefault("session", str(out))
+        summary.setdefault("cameras", [summary.get("camera", "arm")])
+        summary["bytes"] = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+        summary["wall_s"] = round(time.monotonic() - t_wall, 2)
         return summary
     from capture_node.detect import Detector  # numba: imported only when simulating
     from ..sessions import SessionWriter

@@ -414,3 +414,15 @@ def test_cli_simulate(tmp_path, capsys):
     assert main(["simulate", "--motion", "builtin:nope", "--out", str(tmp_path / "n")]) == 2
     assert main(["simulate", "--motion", "builtin:walk", "--out", str(tmp_path / "n"),
                  "--drop-rate", "1.5"]) == 2
+
+
+def test_cli_builtin_arm_dispatch(tmp_path):
+    pytest.importorskip("tracker_node.armsim")
+    from common.cli import main
+
+    rc = main(["simulate", "--motion", "builtin:arm", "--out", str(tmp_path / "arm"),
+               "--seconds", "0.2", "--seed", "1", "--json", str(tmp_path / "a.json")])
+    assert rc == 0
+    s = json.loads((tmp_path / "a.json").read_text())
+    assert s["motion"] == "builtin:arm" and "frame/arm" in s["streams"]
+    assert (tmp_path / "arm" / "ground_truth").is_dir()
