@@ -117,3 +117,42 @@ def align_similarity(est: list[Camera], true: list[Camera]) -> list[Camera]:
         from common.camera import rotation_to_rvec
         out.append(e.with_extrinsics(rotation_to_rvec(R), t))
     return out
+
+
+def write_dots_session(path, cameras: list[Camera], dots: list[list[np.ndarray | None]],
+                       rate_hz: float = 60.0, t0_ns: int = 1_700_000_000_000_000_000) -> None:
+    """A session with one ``dots/<cam>`` stream per camera (synchronized, trigger 0).
+
+    ``dots[c][f]`` is camera c's (K, 2) dots in frame f, or None for a dropped frame.
+    """
+    from common.messages import encode, topic
+    from common.sessions import SessionWriter
+
+    w = SessionWriter(path, rate_hz=rate_hz, fsync_interval_s=60.0)
+    try:
+        for c, cam in enumerate(cameras):
+            tp = topic("dots", cam.id)
+            seq = 0
+            lost = 0
+            for f, d in enumerate(dots[c]):
+                if d is None:
+                    lost += 1
+                    continue
+                d = np.asarray(d, float).reshape(-1, 2)
+                arr = np.c_[d, np.full(len(d), 200.0)].astype(np.float32)
+                t_ns = t0_ns + int(round(f * 1e9 / rate_hz))
+                w.write(tp, encode("dots", f"capture-{cam.id}", seq, t_ns, cam=cam.id, frame=f,
+                                   width=cam.width, height=cam.height, dots=arr, dropped=lost,
+                                   trigger=0), t_ns + 2_000_000)
+                seq += 1
+                lost = 0
+    finally:
+        w.close()
+
+
+def dots_lists(uv: np.ndarray) -> list[list[np.ndarray]]:
+    """Per camera and frame dot arrays (K, 2) of uv (C, F, K, 2); empty where NaN."""
+    out = []
+    for c in range(uv.shape[0]):
+        out.append([u if np.isfinite(u).all() else np.zeros((0, 2)) for u in uv[c]])
+    return out

@@ -1019,6 +1019,13 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
     bad = ~keep_obs.reshape(-1, 2).all(1)
     uv_fig[cam_i[bad], frames[slot_i[bad]]] = np.nan
     fig = wand_figures(out_cams, uv_fig, rod_length_m)
+    # global scale from the rod (thesis's last step): the mean of the freely triangulated rods
+    # is made exactly the given length (the BA's hard constraint leaves it a few um off)
+    k = rod_length_m / fig["rod_mean_m"] if math.isfinite(fig["rod_mean_m"]) else 1.0
+    if abs(k - 1) < MAX_ROD_ERROR:
+        for c in out_cams:
+            c.tvec = c.tvec * k
+        fig = wand_figures(out_cams, uv_fig, rod_length_m)
     per_cam = {}
     warnings = []
     n_obs = seen.sum(1)
