@@ -144,11 +144,6 @@ def _two_link(root, end, l1, l2, pole):
     return root + a * u + h * p
 
 
-def _rot_z(psi):
-    c, s = np.cos(psi), np.sin(psi)
-    return c, s
-
-
 def _frame_vectors(psi):
     """Forward, left unit vectors (T, 3) of headings ``psi`` (T,)."""
     c, s = np.cos(psi), np.sin(psi)

@@ -21,7 +21,6 @@ given to the constructor (default 0: the capture node adds its clock).
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Iterator
 from urllib.parse import parse_qsl

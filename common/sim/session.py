@@ -56,6 +56,10 @@ def _rig(cameras, calibration) -> Calibration:
                              "simulator needs a full calibration")
         if not cal.cameras:
             raise InputError(f"calibration {calibration}: no [[camera]]")
+        if cal.world.startswith("camera:"):
+            raise InputError(f"calibration {calibration}: world = {cal.world!r}; the simulated "
+                             "actors live in the floor frame, give a calibration after "
+                             "'calibrate floor' (world = \"floor\")")
         return cal
     if not (isinstance(cameras, (int, np.integer)) and 1 <= cameras <= 16):
         raise InputError(f"--cameras must be an integer in 1..16, got {cameras!r}")

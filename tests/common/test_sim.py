@@ -299,7 +299,6 @@ def walk_session(tmp_path_factory):
 
 
 def test_session_layout_and_ground_truth(walk_session):
-    from common.messages import decode
     from common.sessions import SessionReader
 
     out, s = walk_session
@@ -396,6 +395,12 @@ def test_offsets_and_calibration_file(tmp_path):
     assert md.labels == ["TRI_O", "TRI_X", "TRI_Y"]
     with pytest.raises(InputError, match="session exists"):
         simulate("builtin:triangle", tmp_path / "tri", seconds=0.5, progress=False)
+    cam_world = default_rig(2)
+    cam_world.world = "camera:cam1"
+    save_calibration(cam_world, tmp_path / "camworld.toml")
+    with pytest.raises(InputError, match="floor frame"):
+        simulate("builtin:walk", tmp_path / "y", calibration=tmp_path / "camworld.toml",
+                 seconds=0.5, progress=False)
     with pytest.raises(InputError, match="offsets"):
         simulate("builtin:triangle", tmp_path / "x", cameras=2, offsets_s=[0, 1, 2],
                  seconds=0.5, progress=False)
