@@ -168,6 +168,7 @@ class ArmTracker:
         across = np.asarray(self.cfg.across_px, float) * scale
         c = arm_contour(self.arm, self.cam, theta)
         uv, duv, off = sample_points(c, self.cfg.along, across)
+        self._uv = uv
         val, grad = bilinear_grad(sil, uv, self.cfg.impl)
         ok = np.isfinite(val)
         expected = self._expected(off, scale)
@@ -214,17 +215,24 @@ class ArmTracker:
         xi, Pi = x0, P0
         ok = None
         for it, sc in enumerate(scales):
+            x_lin = xi
             h, C, ok = self.measure(self.silhouette(sc), xi[:4], sc)
             if not ok.any():
                 return x0, P0, 1.0, 0
             R = np.full(len(h), self.cfg.r_sample)
             xi, Pi, _ = update_implicit(x0, P0, h, C, R, None if it == 0 else xi)
         xi[4:] = np.clip(xi[4:], -THETA_DOT_MAX, THETA_DOT_MAX)
-        return xi, Pi, self._fit(self.last_silhouette, xi), int(ok.sum())
+        # the fit at the posterior, to first order from the last linearisation (scale 1):
+        # saves a contour evaluation per frame
+        h_post = h + C @ (xi - x_lin)
+        self._last_uv = self._uv
+        return xi, Pi, fit_quality(h_post[ok]), int(ok.sum())
 
-    def _roi(self, x, margin_px: float = 40.0):
-        c = arm_contour(self.arm, self.cam, x[:4])
-        uv, _, _ = sample_points(c, self.cfg.along, np.asarray(self.cfg.across_px) * 3)
+    def _roi(self, margin_px: float = 48.0):
+        """Box around the last frame's samples (the arm moves little in a frame)."""
+        uv = getattr(self, "_last_uv", None)
+        if uv is None or not np.isfinite(uv).any():
+            return None
         lo = np.nanmin(uv, axis=0) - margin_px
         hi = np.nanmax(uv, axis=0) + margin_px
         return (lo[0], lo[1], hi[0] + 1, hi[1] + 1)
@@ -243,7 +251,7 @@ class ArmTracker:
         if self.state == "tracking":
             try:
                 if cfg.roi:
-                    roi = self._roi(xp)
+                    roi = self._roi()
                 fast = cfg.adaptive and self._image_speed_px(xp) > ADAPTIVE_PX
             except ValueError:
                 roi = None
