@@ -405,6 +405,12 @@ class Grouper:
         g = groups()
         est = [tid for tid, d in g.items() if len(d) >= 2]
         est, X, D, xyz, _ = check(est, g, refine=False)
+        # a two-view candidate whose ray is explained by another candidate (with support
+        # independent of it) is a ghost of Fig. B.4: free its rays
+        if len(est) >= 2 and self._ghost_rays(est, g, X, D, xyz, where):
+            g = groups()
+            est = [tid for tid, d in g.items() if len(d) >= 2]
+            est, X, D, xyz, _ = check(est, g, refine=False)
 
         # lone segments: attach to candidates, then pair among themselves, then attach again
         for rnd in range(2):
@@ -433,6 +439,10 @@ class Grouper:
                 g = groups()
                 est = [tid for tid, d in g.items() if len(d) >= 2]
                 est, X, D, xyz, _ = check(est, g, refine=False)
+        if len(est) >= 2 and self._ghost_rays(est, g, X, D, xyz, where):
+            g = groups()
+            est = [tid for tid, d in g.items() if len(d) >= 2]
+            est, X, D, xyz, _ = check(est, g, refine=False)
         # one marker reconstructed twice from disjoint camera sets: merge the two candidates
         if len(est) >= 2:
             dd = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
@@ -481,6 +491,28 @@ class Grouper:
         return FrameResult(t, np.asarray(est, dtype=np.int64), xyz.reshape(-1, 3),
                            np.asarray(res, float), np.asarray(support, np.int64), merged,
                            n_dots, n_lone)
+
+    def _ghost_rays(self, est, g, X, D, xyz, where) -> bool:
+        r = self.rules
+        mask = np.isfinite(X[..., 0])  # (C, P)
+        n = mask.sum(axis=0)
+        freed = False
+        for p in np.flatnonzero(n == 2):
+            for c in np.flatnonzero(mask[:, p]):
+                d = point_ray_distance(self.centers[c], D[c, p], xyz)  # (P,)
+                others = (~mask[c]) & (n >= 2)
+                others[p] = False
+                # the other candidate must not rely on this candidate's other camera
+                hit = np.flatnonzero(others & (np.nan_to_num(d, nan=np.inf) < r.attach_m))
+                # (a duplicate of the same marker from other cameras is merged later instead)
+                if len(hit) == 1 and np.linalg.norm(xyz[hit[0]] - xyz[p]) > r.ambiguity_m:
+                    tid = est[p]
+                    for s in list(g[tid].values()):
+                        self._detach(s)
+                    self.counters["ghosts_freed"] = self.counters.get("ghosts_freed", 0) + 1
+                    freed = True
+                    break
+        return freed
 
     def _attach(self, t, lone, where, dirs, g, est, xyz, merged):
         r = self.rules

@@ -157,6 +157,10 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto") -> tuple[np.ndar
         for uc, a2 in ups[:3]:
             rest2 = np.array([i for i in rest if i not in (a2["NECK"], a2["LSHO"], a2["RSHO"])])
             torso = X[a2["NECK"]]
+            left_t = X[a2["LSHO"]] - X[a2["RSHO"]]
+            left_t[2] = 0
+            left_t /= max(np.linalg.norm(left_t), 1e-9)
+            fwd_t = np.cross(left_t, [0, 0, 1.0])  # the trunk's forward direction
             # arms: ordered (LELB, LWRI, RELB, RWRI) over the rest, vectorized
             perms = np.array(list(itertools.permutations(range(len(rest2)), 4)))
             idx = rest2[perms]
@@ -204,7 +208,7 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto") -> tuple[np.ndar
                         cf += ((_d(an, kn) - tmpl[(sd + "KNE", sd + "ANK")]) / sig) ** 2
                         cf += ((_d(an, to) - tmpl[(sd + "ANK", sd + "TOE")]) / sig) ** 2
                         cf += 4.0 * (an[:, 2] > kn[2])
-                        cf += 4.0 * (((to - an) @ fwd) < 0)  # toes in front of the ankle
+                        cf += 16.0 * (((to - an) @ fwd_t) < 0)  # toes in front of the ankle
                     latf = (Fq - torso) @ left
                     cf += 1.0 * ((latf[:, 0] < latf[:, 1]).astype(float) + (latf[:, 2] < latf[:, 3]))
                     k2 = int(np.argmin(cf))
@@ -390,6 +394,26 @@ def canonical_tids(frames) -> list[np.ndarray]:
     return [np.array([find(int(u)) for u in fr.tids], dtype=np.int64) for fr in frames]
 
 
+def _consistent_init(frames, tids, t, start_pose, rules, checks=(3, 6, 9)) -> bool:
+    """Whether the anatomical labelling of frame t agrees with the one of later frames."""
+    lab, cost = anatomy_labels(frames[t].xyz_m, start_pose)
+    if not cost < rules.init_max_cost:
+        return False
+    ref = {int(u): int(L) for u, L in zip(tids[t], lab) if L >= 0}
+    agree = 0
+    for k in checks:
+        if t + k >= len(frames) or len(tids[t + k]) < M:
+            continue
+        lab2, c2 = anatomy_labels(frames[t + k].xyz_m, start_pose)
+        if not c2 < rules.init_max_cost:
+            return False
+        for u, L in zip(tids[t + k], lab2):
+            if int(u) in ref and L >= 0 and ref[int(u)] != int(L):
+                return False
+        agree += 1
+    return agree >= 1 or t + max(checks) >= len(frames)
+
+
 def label_sequence(frames, rules: LabelRules | None = None, start_pose: str = "auto"
                    ) -> SequenceLabels:
     """Label a whole take: initial labelling at the first frame it succeeds, then both ways."""
@@ -401,7 +425,8 @@ def label_sequence(frames, rules: LabelRules | None = None, start_pose: str = "a
     fwd = Labeller(rules, st, start_pose)
     t_init = -1
     for t in range(T):
-        if len(tids[t]) >= M and fwd.try_init(t, tids[t], frames[t].xyz_m):
+        if len(tids[t]) >= M and _consistent_init(frames, tids, t, start_pose, rules) \
+                and fwd.try_init(t, tids[t], frames[t].xyz_m):
             t_init = t
             break
     if t_init < 0:

@@ -1,0 +1,215 @@
+"""Reconstruction core: segments, correspondence, triangulation, labelling, offline pipeline."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.camera import Camera
+from common.conventions import MARKERS
+from reconstruct_node.correspond import Grouper, MatchRules, SegmentTable
+from reconstruct_node.evaluate import evaluate
+from reconstruct_node.label import LR_PAIRS, Labeller, LabelRules, LabelState, anatomy_labels
+from reconstruct_node.offline import rays_of, reconstruct_frames
+from reconstruct_node.segments import SegmentRules, SegmentTracker, match_dots
+from reconstruct_node.simdots import project_dots, ring_rig, synthetic_walk
+from reconstruct_node.triangulate import refine_nview, triangulate_nview, two_ray_error
+
+DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+C3D = DATA / "markers_c3d_trc" / "cmu" / "07_01.c3d"
+
+
+# -- segments ----------------------------------------------------------------
+def test_match_dots_thesis_thresholds():
+    rules = SegmentRules()
+    pred = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0], [300.0, 0.0]])
+    has_vel = np.array([True, True, False, False])
+    uv = np.array([[1.0, 0.0],  # 1 px from seg 0: continues (velocity rule 1.5 px)
+                   [101.6, 0.0],  # 1.6 px from seg 1: too far for the velocity rule
+                   [205.0, 0.0],  # 5 px from seg 2: fine for the position rule (6 px)
+                   [303.0, 0.0], [296.0, 0.0]])  # seg 3: second nearest 4 px < 6 px
+    m = match_dots(pred, has_vel, uv, rules)
+    assert m.tolist() == [0, -1, 2, -1]
+
+
+def test_match_dots_unique_claims():
+    pred = np.array([[0.0, 0.0], [0.5, 0.0]])
+    uv = np.array([[0.25, 0.0], [50.0, 0.0]])
+    m = match_dots(pred, np.array([True, True]), uv, SegmentRules())
+    assert m.tolist() == [-1, -1]
+
+
+def test_tracker_follows_moving_dots_and_ends_ambiguous_ones():
+    tr = SegmentTracker(SegmentRules())
+    ids = []
+    for k in range(10):
+        uv = np.array([[10.0 + 3 * k, 50.0], [200.0, 50.0 + 0.2 * k]])
+        ids.append(tr.step(uv))
+    # the moving dot (3 px/frame) breaks once at the start (6 px rule holds), then continues
+    a = [i[0] for i in ids]
+    b = [i[1] for i in ids]
+    assert len(set(b)) == 1
+    assert len(set(a[1:])) == 1
+    with pytest.raises(ValueError, match="near_px"):
+        SegmentRules(near_px=0)
+
+
+# -- geometry ----------------------------------------------------------------
+def test_two_ray_error_and_refinement():
+    o1, o2 = np.zeros(3), np.array([1.0, 0, 0])
+    d1 = np.array([0, 0, 1.0])
+    d2 = np.array([0, 0, 1.0])
+    assert two_ray_error(o1, d1, o2, d2) == pytest.approx(0.5)
+    d3 = np.array([0, 1.0, 0])
+    assert two_ray_error(o1, d1, np.array([0, 0, 0.2]) + [0.1, 0, 0], d3) == pytest.approx(0.05)
+    cams = ring_rig(4)
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-0.5, 0.5, (50, 3)) + [0, 0, 1]
+    Rt = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in cams])
+    f = np.array([c.fx for c in cams])
+    xy = np.stack([c.undistort(c.project(X)) for c in cams])
+    assert np.allclose(triangulate_nview(Rt, xy), X, atol=1e-9)
+    noisy = xy + rng.normal(0, 0.3, xy.shape) / f[:, None, None]
+    X0 = triangulate_nview(Rt, noisy)
+    X1 = refine_nview(Rt, noisy, X0, None, f)
+
+    def cost(Y):
+        p = np.einsum("cij,nj->cni", Rt[:, :, :3], Y) + Rt[:, None, :, 3]
+        return (((p[..., :2] / p[..., 2:] - noisy) * f[:, None, None]) ** 2).sum()
+
+    assert cost(X1) <= cost(X0) + 1e-12
+
+
+def test_ghost_of_fig_b4_is_not_reconstructed():
+    """Two markers coplanar with two camera centres in one frame, then moving apart."""
+    cams = [Camera.look_at("a", 640, 480, 600, (-3, -4, 1.5), (0, 0, 1)),
+            Camera.look_at("b", 640, 480, 600, (3, -4, 1.5), (0, 0, 1))]
+    T = 40
+    t = np.arange(T)
+    # both markers in the plane z = 1.5 (which holds both camera centres) at t = 0
+    m1 = np.stack([-0.3 + 0.0 * t, 0.0 * t, 1.5 + 0.004 * t], 1)
+    m2 = np.stack([0.3 + 0.0 * t, 0.5 + 0.0 * t, 1.5 - 0.004 * t], 1)
+    xyz = np.stack([m1, m2], 1)
+    frames, _ = project_dots(cams, xyz, noise_px=0.02, occlude=False)
+    rec = reconstruct_frames(cams, frames, label=False)
+    for k, fr in enumerate(rec.frames):
+        if len(fr.tids):
+            d = np.linalg.norm(fr.xyz_m[:, None] - xyz[k][None], axis=2).min(axis=1)
+            assert (d < 0.01).all(), f"ghost at frame {k}"
+    n = sum(len(fr.tids) for fr in rec.frames)
+    assert n >= 2 * (T - 5)
+
+
+# -- labelling ---------------------------------------------------------------
+def test_anatomy_labels_a_walk_in_any_order():
+    walk = synthetic_walk(2.0)
+    rng = np.random.default_rng(0)
+    for t in range(0, len(walk), 17):
+        perm = rng.permutation(18)
+        lab, cost = anatomy_labels(walk[t][perm])
+        assert (lab == perm).all(), t
+        assert cost < LabelRules().init_max_cost
+    with pytest.raises(ValueError, match="start_pose"):
+        anatomy_labels(walk[0], "sitting")
+    lab, cost = anatomy_labels(walk[0][:10])
+    assert (lab == -1).all() and cost == np.inf
+
+
+def test_labeller_repairs_a_left_right_swap():
+    walk = synthetic_walk(3.0)
+    st = LabelState()
+    lab = Labeller(LabelRules(), st)
+    tids = np.arange(18)
+    for t in range(60):  # statistics from correctly labelled frames
+        out = lab.step(t, tids, walk[t])
+    assert (out == np.arange(18)).all()
+    a, b = LR_PAIRS[5]  # knees
+    st.label_of[a], st.label_of[b] = b, a
+    for t in range(60, 100):
+        out = lab.step(t, tids, walk[t])
+    assert out[a] == a and out[b] == b
+    assert any(e["event"] == "swap" for e in st.events)
+
+
+def test_new_thread_after_occlusion_gets_its_label():
+    walk = synthetic_walk(3.0)
+    lab = Labeller(LabelRules())
+    tids = np.arange(18)
+    for t in range(60):
+        lab.step(t, tids, walk[t])
+    # the left knee disappears, then comes back as a new thread 99
+    keep = np.array([i for i in range(18) if i != MARKERS.index("LKNE")])
+    for t in range(60, 70):
+        lab.step(t, tids[keep], walk[t][keep])
+    t2 = tids.copy()
+    t2[MARKERS.index("LKNE")] = 99
+    out = lab.step(70, t2, walk[70])
+    assert out[MARKERS.index("LKNE")] == MARKERS.index("LKNE")
+
+
+# -- pipeline ----------------------------------------------------------------
+def _run(xyz, cams, **kw):
+    frames, _ = project_dots(cams, xyz, noise_px=0.1, seed=3, **kw)
+    rec = reconstruct_frames(cams, frames)
+    return rec, evaluate(rec, xyz, cams, frames)
+
+
+def _sim_walk(seconds, seed):
+    from common.sim.actors import make_actor
+
+    return make_actor("builtin:walk", seconds=seconds, rate_hz=60.0, rng=seed).xyz_m
+
+
+def _studio_rig(n=4):
+    from common.sim.rig import default_rig
+
+    return default_rig(n).cameras  # the simulated studio: distortion, one wide camera
+
+
+def test_walk_reconstructed_and_labelled():
+    cams = _studio_rig(4)
+    xyz = _sim_walk(3.0, 0)
+    rec, ev = _run(xyz, cams)
+    assert ev["ghosts"] == 0
+    assert ev["reconstructed_fraction"] >= 0.99
+    assert ev["right_label_fraction"] >= 0.999
+    assert ev["rms_over_floor"] <= 1.1
+    assert any(e["event"] == "initial" for e in rec.events)
+    assert rec.xyz_m.shape == (len(xyz), 18, 3)
+    ok = np.isfinite(rec.xyz_m[..., 0])
+    assert (rec.support[ok] > 0).all() and np.isfinite(rec.residual_m[ok]).all()
+
+
+def test_starting_mid_walk_is_labelled():
+    cams = _studio_rig(4)
+    xyz = _sim_walk(5.0, 1)[100:]  # not a standing start
+    rec, ev = _run(xyz, cams)
+    assert ev["ghosts"] == 0
+    assert ev["right_label_fraction"] >= 0.999
+    assert ev["labelled_of_seen2"] >= 0.95
+
+
+def test_grouper_rejects_camera_without_extrinsics():
+    cam = Camera("x", 640, 480, 600, 600, 320, 240)
+    with pytest.raises(ValueError, match="intrinsics only"):
+        Grouper([cam, cam])
+
+
+def test_bad_frames_shape():
+    cams = ring_rig(3)
+    with pytest.raises(ValueError, match="frames_uv"):
+        reconstruct_frames(cams, [[np.zeros((0, 2))] * 2])
+
+
+@pytest.mark.skipif(not C3D.is_file(), reason=f"real data {C3D} not present")
+def test_real_walk_targets():
+    from common.markers import read_markers, to_marker_set
+
+    md = to_marker_set(read_markers(C3D))
+    xyz = md.xyz_m - np.array([np.nanmean(md.xyz_m[..., 0]), np.nanmean(md.xyz_m[..., 1]), 0])
+    rec, ev = _run(xyz, ring_rig(4))
+    assert ev["ghosts"] == 0
+    assert ev["reconstructed_fraction"] >= 0.995
+    assert ev["right_label_fraction"] >= 0.999
+    assert ev["rms_over_floor"] <= 1.1
