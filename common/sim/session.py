@@ -78,10 +78,19 @@ def _offsets(offsets_s, n: int) -> np.ndarray:
     return o
 
 
-def studio_table(cal: Calibration, motion: str, rate_hz: float, offsets: np.ndarray) -> dict:
-    """The ``[studio]`` table of a simulated session (a valid studio config, SPEC §4)."""
+def studio_table(cal: Calibration, motion: str, rate_hz: float, offsets: np.ndarray,
+                 query: str = "") -> dict:
+    """The ``[studio]`` table of a simulated session (a valid studio config, SPEC §4).
+
+    Each camera's ``source`` is the ``sim:`` spec that renders the same frames
+    (:class:`common.sim.frames.SimFrameSource`).
+    """
+    def src(i):
+        q = query + (f"&offset_ms={offsets[i] * 1e3:.9g}" if offsets[i] else "")
+        return f"sim:{motion}" + (f"?{q.lstrip('&')}" if q else "")
+
     return {"studio": {"name": "sim", "rate_hz": float(rate_hz)},
-            "camera": [{"id": c.id, "source": f"sim:{motion}",
+            "camera": [{"id": c.id, "source": src(i),
                         "publish": f"tcp://127.0.0.1:{5550 + i}", "width": int(c.width),
                         "height": int(c.height), "fps": float(rate_hz),
                         "time_offset_s": float(offsets[i])}
@@ -182,8 +191,17 @@ def simulate(motion: str, out, *, cameras: int = 4, calibration=None, seconds: f
     C = len(cal.cameras)
     if t0_ns is None:
         t0_ns = (time.time_ns() // 1_000_000_000) * 1_000_000_000
+    query = [f"seconds={seconds:.9g}", f"rate={rate_hz:.9g}"]
+    if seed is not None:
+        query.append(f"seed={int(seed)}")
+    query.append(f"calibration={Path(calibration).resolve()}" if calibration is not None
+                 else f"cameras={len(cal.cameras)}")
+    for key, v in (("noise", noise_px), ("drop", drop_rate), ("stray", stray),
+                   ("exposure_ms", exposure_s * 1e3)):
+        if v:
+            query.append(f"{key}={v:.9g}")
     writer = SessionWriter(out, rate_hz=rate_hz, studio=studio_table(cal, motion, rate_hz,
-                                                                     offsets),
+                                                                     offsets, "&".join(query)),
                            extra={"simulation": {
                                "motion": motion, "seconds": float(seconds),
                                "noise_px": float(noise_px), "drop_rate": float(drop_rate),

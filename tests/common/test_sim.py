@@ -369,6 +369,12 @@ def test_sim_frame_source_matches_simulate(walk_session):
     for (k, t_ns, img), m in zip(got[:5], stored[:5]):
         assert t_ns == round(k / 60 * 1e9)
         assert np.array_equal(img, np.frombuffer(m["data"], np.uint8).reshape(480, 640))
+    # the session's studio table names a source that renders the same frames
+    spec = SessionReader(out).studio["camera"][1]["source"]
+    assert spec.startswith("sim:builtin:walk?") and "seed=4" in spec
+    again = SimFrameSource(spec, "cam2")
+    k, t_ns, img = next(iter(again))
+    assert k == got[0][0] and np.array_equal(img, got[0][2])
     # a session directory plays its stored frames back
     back = list(SimFrameSource(str(out), "cam2"))
     assert len(back) == len(stored) and np.array_equal(back[3][2], got[3][2])
