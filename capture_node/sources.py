@@ -1,0 +1,522 @@
+"""Frame sources of the capture node behind one interface (SPEC §2 ``SRC``).
+
+``open_source(spec, ...)`` returns a :class:`FrameSource`; ``source.read()`` returns the next
+:class:`Frame` or None (offline: end of stream; live: no frame now — the camera is lost and being
+retried, see ``source.state``).  Specs:
+
+``v4l2:/dev/videoN``
+    A live camera through OpenCV's V4L2 backend, with FOURCC (GREY, YUYV, MJPG), size, frame rate,
+    exposure and gain set.  The driver's buffer timestamp (``CAP_PROP_POS_MSEC``, CLOCK_MONOTONIC)
+    is converted to CLOCK_REALTIME when present, else the time of arrival is used.
+``video:PATH``, ``images:GLOB``
+    Offline: frames numbered from 0 in source order, ``t_ns = index / rate``; a frame that cannot
+    be read is skipped and counted in the next frame's ``dropped``.
+``sim:SPEC``
+    The simulated studio (:class:`common.sim.frames.SimFrameSource`).
+``replay:SESSION``
+    Frames stored in a session's ``frame/<cam>`` stream.
+
+Live cameras: :class:`LiveSource` wraps a *device* (anything with ``open()``, ``read() ->
+(ok, image, t_ns or None)`` and ``close()``; :class:`V4L2Device` for real cameras, fakes in the
+tests).  A read failure or a stall longer than ``stall_s`` marks the source ``lost``; it is
+reopened with exponential backoff (``BACKOFF_S``) and, when frames come back, the frames missed
+meanwhile are counted from the timestamps (the thesis's missed-frame detection: a gap of ``dt``
+at frame period ``T`` lost ``round(dt / T) - 1`` frames) and the frame counter jumps by as much.
+"""
+from __future__ import annotations
+
+import glob as _glob
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import DeviceError, InputError
+
+log = logging.getLogger(__name__)
+
+BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+STALL_S = 1.0
+PIXEL_FORMATS = ("GREY", "YUYV", "MJPG")
+MAX_CONSECUTIVE_BAD = 50
+
+
+@dataclass
+class Frame:
+    """One frame of a source.
+
+    Attributes
+    ----------
+    index : int
+        Camera frame counter (jumps over lost frames).
+    t_ns : int
+        Capture time, CLOCK_REALTIME ns (offline: index / rate).
+    image : (H, W) uint8 or uint16 ndarray
+        Grayscale image.
+    dropped : int
+        Frames lost or unreadable since the previous frame.
+    color : (H, W, 3) uint8 BGR ndarray or None
+        The colour image when the source has one (for ``frame/<cam>`` ycrcb8/jpeg).
+    """
+
+    index: int
+    t_ns: int
+    image: np.ndarray
+    dropped: int = 0
+    color: np.ndarray | None = None
+
+
+def to_gray(img: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """(gray, colour or None) of an OpenCV image (gray, BGR or BGRA)."""
+    if img.ndim == 2:
+        return img, None
+    if img.ndim == 3 and img.shape[2] == 1:
+        return img[:, :, 0], None
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        import cv2
+
+        bgr = img[:, :, :3] if img.shape[2] == 4 else img
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), np.ascontiguousarray(bgr)
+    raise ValueError(f"image of shape {img.shape} is neither grayscale nor BGR")
+
+
+class FrameSource:
+    """Base class: ``read() -> Frame | None``, ``close()``, iteration, ``state``.
+
+    Attributes
+    ----------
+    spec : str
+    width, height : int or None
+        Frame size when known in advance.
+    rate_hz : float
+    live : bool
+        True for cameras (and paced simulations): ``read`` returning None is not the end.
+    state : str
+        ``ok``, ``lost`` (live, being retried) or ``ended``.
+    """
+
+    live = False
+
+    def __init__(self, spec: str, rate_hz: float):
+        self.spec = spec
+        self.rate_hz = float(rate_hz)
+        self.width = None
+        self.height = None
+        self.state = "ok"
+        self.last_error = ""
+
+    def read(self) -> Frame | None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __iter__(self):
+        while True:
+            f = self.read()
+            if f is None:
+                if self.live and self.state != "ended":
+                    continue
+                return
+            yield f
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# --------------------------------------------------------------------------
+# offline sources
+# --------------------------------------------------------------------------
+class ImagesSource(FrameSource):
+    """``images:GLOB``: the matching files in lexicographic order."""
+
+    def __init__(self, pattern: str, rate_hz: float):
+        super().__init__(f"images:{pattern}", rate_hz)
+        self.files = sorted(_glob.glob(pattern))
+        if not self.files:
+            raise InputError(f"images:{pattern}: no file matches")
+        self._i = 0
+        self._pending_drop = 0
+
+    def read(self) -> Frame | None:
+        import cv2
+
+        while self._i < len(self.files):
+            i = self._i
+            self._i += 1
+            img = cv2.imread(self.files[i], cv2.IMREAD_UNCHANGED)
+            if img is None or img.dtype not in (np.uint8, np.uint16):
+                log.warning("%s: unreadable image, skipped", self.files[i])
+                self.last_error = f"{self.files[i]}: unreadable"
+                self._pending_drop += 1
+                continue
+            gray, color = to_gray(img)
+            d, self._pending_drop = self._pending_drop, 0
+            return Frame(i, int(round(i / self.rate_hz * 1e9)), np.ascontiguousarray(gray), d,
+                         color)
+        self.state = "ended"
+        return None
+
+
+class VideoSource(FrameSource):
+    """``video:PATH``: any file OpenCV reads; corrupt frames are skipped and counted."""
+
+    def __init__(self, path: str, rate_hz: float):
+        import cv2
+
+        super().__init__(f"video:{path}", rate_hz)
+        if not Path(path).is_file():
+            raise InputError(f"video:{path}: no such file")
+        self.cap = cv2.VideoCapture(path)
+        if not self.cap.isOpened():
+            raise InputError(f"video:{path}: OpenCV cannot open it (corrupt or unknown format)")
+        n = self.cap.get(cv2.CAP_PROP_FRAME_COUNT)
+        self.n_frames = int(n) if n and n > 0 else None
+        self.width = int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)) or None
+        self.height = int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) or None
+        self._i = 0
+        self._pending_drop = 0
+
+    def read(self) -> Frame | None:
+        bad = 0
+        while True:
+            if self.n_frames is not None and self._i >= self.n_frames:
+                break
+            i = self._i
+            self._i += 1
+            ok, img = self.cap.read()
+            if ok and img is not None:
+                gray, color = to_gray(img)
+                d, self._pending_drop = self._pending_drop, 0
+                return Frame(i, int(round(i / self.rate_hz * 1e9)), np.ascontiguousarray(gray),
+                             d, color)
+            if self.n_frames is None:
+                break
+            bad += 1
+            self._pending_drop += 1
+            self.last_error = f"{self.spec}: frame {i} unreadable"
+            log.warning("%s: frame %d unreadable, skipped", self.spec, i)
+            if bad >= MAX_CONSECUTIVE_BAD:
+                self.last_error = f"{self.spec}: {bad} unreadable frames in a row, giving up"
+                break
+        self.state = "ended"
+        return None
+
+    def close(self) -> None:
+        self.cap.release()
+
+
+class ReplaySource(FrameSource):
+    """``replay:SESSION``: frames of the session's ``frame/<cam>`` stream."""
+
+    def __init__(self, session: str, cam_id: str, rate_hz: float | None):
+        from common.sessions import SessionReader
+
+        self.reader = SessionReader(session)
+        super().__init__(f"replay:{session}", rate_hz or float(self.reader.rate_hz))
+        topic = f"frame/{cam_id}"
+        if topic not in self.reader.topics:
+            raise InputError(f"replay:{session}: no stream {topic!r} (has {self.reader.topics})")
+        self._it = iter(self.reader.records(topic))
+        self._pending_drop = 0
+
+    def read(self) -> Frame | None:
+        from common.messages import MessageError, decode
+
+        for rec in self._it:
+            try:
+                m = decode(rec.payload, "frame")
+                img, color = decode_frame(m)
+            except (MessageError, ValueError) as e:
+                self._pending_drop += 1
+                self.last_error = f"{self.spec}: {e}"
+                continue
+            d, self._pending_drop = self._pending_drop, 0
+            return Frame(int(m["frame"]), int(m["t_ns"]), img, d, color)
+        self.state = "ended"
+        return None
+
+
+def decode_frame(m: dict) -> tuple[np.ndarray, np.ndarray | None]:
+    """(gray, colour or None) of a decoded ``frame`` message."""
+    import cv2
+
+    w, h, enc, data = m["width"], m["height"], m["encoding"], m["data"]
+    if enc == "gray8":
+        if len(data) != w * h:
+            raise ValueError(f"gray8 frame of {len(data)} bytes for {w}x{h}")
+        return np.frombuffer(data, np.uint8).reshape(h, w).copy(), None
+    if enc in ("bgr8", "ycrcb8"):
+        if len(data) != w * h * 3:
+            raise ValueError(f"{enc} frame of {len(data)} bytes for {w}x{h}")
+        img = np.frombuffer(data, np.uint8).reshape(h, w, 3)
+        bgr = img.copy() if enc == "bgr8" else cv2.cvtColor(img, cv2.COLOR_YCrCb2BGR)
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), bgr
+    if enc == "jpeg":
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ValueError("undecodable jpeg frame")
+        return to_gray(img)
+    raise ValueError(f"unknown frame encoding {enc!r}")
+
+
+class SimSource(FrameSource):
+    """``sim:SPEC``: wraps :class:`common.sim.frames.SimFrameSource`.
+
+    ``paced`` (the node) delivers frames at their times like a camera; offline (``lumocap
+    detect``) they come as fast as they are rendered with ``t_ns = index / rate``.
+    """
+
+    def __init__(self, spec: str, cam_id: str, rate_hz: float, paced: bool = False):
+        try:
+            from common.sim.frames import SimFrameSource
+        except ImportError as e:
+            raise InputError(f"sim:{spec}: the simulator is not available ({e})") from None
+        super().__init__(f"sim:{spec}", rate_hz)
+        self.paced = paced
+        self.live = paced
+        t0 = time.time_ns() if paced else 0
+        self.sim = SimFrameSource(spec, cam_id, t0_ns=t0)
+        self.width, self.height = int(self.sim.width), int(self.sim.height)
+        self.rate_hz = float(self.sim.rate_hz)
+        self._it = iter(self.sim)
+        self._prev = None
+
+    def read(self) -> Frame | None:
+        try:
+            k, t_ns, img = next(self._it)
+        except StopIteration:
+            self.state = "ended"
+            return None
+        if self.paced:
+            wait = (t_ns - time.time_ns()) * 1e-9
+            if wait > 0:
+                time.sleep(wait)
+        d = 0 if self._prev is None else max(0, k - self._prev - 1)
+        self._prev = k
+        return Frame(int(k), int(t_ns), np.ascontiguousarray(img), d)
+
+
+# --------------------------------------------------------------------------
+# live cameras
+# --------------------------------------------------------------------------
+class V4L2Device:
+    """A V4L2 camera through ``cv2.VideoCapture(path, cv2.CAP_V4L2)``.
+
+    ``read()`` returns ``(ok, image, t_ns)`` with ``t_ns`` the driver's buffer timestamp
+    converted to CLOCK_REALTIME (None when the driver gives none).
+    """
+
+    def __init__(self, path: str, width: int, height: int, fps: float, pixel_format: str = "GREY",
+                 exposure: float = -1.0, gain: float = -1.0):
+        if pixel_format not in PIXEL_FORMATS:
+            raise InputError(f"pixel_format {pixel_format!r} not one of {list(PIXEL_FORMATS)}")
+        self.path = path
+        self.width, self.height, self.fps = int(width), int(height), float(fps)
+        self.pixel_format = pixel_format
+        self.exposure, self.gain = exposure, gain
+        self.cap = None
+
+    def open(self) -> None:
+        import cv2
+
+        if not Path(self.path).exists():
+            raise DeviceError(f"v4l2:{self.path}: no such device")
+        cap = cv2.VideoCapture(self.path, cv2.CAP_V4L2)
+        if not cap.isOpened():
+            raise DeviceError(f"v4l2:{self.path}: cannot open (permission? in use? check "
+                              "`v4l2-ctl --list-devices` and that the user is in group video)")
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.pixel_format))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+        cap.set(cv2.CAP_PROP_FPS, self.fps)
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 4)
+        if self.pixel_format == "GREY":
+            cap.set(cv2.CAP_PROP_CONVERT_RGB, 0)
+        if self.exposure >= 0:
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2 "manual" mode
+            cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure)
+        if self.gain >= 0:
+            cap.set(cv2.CAP_PROP_GAIN, self.gain)
+        if hasattr(cv2, "CAP_PROP_READ_TIMEOUT_MSEC"):
+            cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(STALL_S * 1000))
+        w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if (w, h) != (self.width, self.height):
+            cap.release()
+            raise DeviceError(f"v4l2:{self.path}: the driver gives {w}x{h}, "
+                              f"configured {self.width}x{self.height}")
+        self.cap = cap
+
+    def read(self):
+        import cv2
+
+        if self.cap is None:
+            return False, None, None
+        ok, img = self.cap.read()
+        if not ok or img is None:
+            return False, None, None
+        t_ms = self.cap.get(cv2.CAP_PROP_POS_MSEC)
+        t_ns = None
+        if t_ms and t_ms > 0:
+            # V4L2 buffer timestamps are CLOCK_MONOTONIC: shift them to CLOCK_REALTIME
+            mono = int(t_ms * 1e6)
+            now_mono = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+            if 0 <= now_mono - mono < 10_000_000_000:
+                t_ns = time.time_ns() - (now_mono - mono)
+        if img.ndim == 3 and img.shape[2] == 2:  # raw YUYV: Y is the first channel
+            img = img[:, :, 0]
+        return True, img, t_ns
+
+    def close(self) -> None:
+        if self.cap is not None:
+            self.cap.release()
+            self.cap = None
+
+
+class LiveSource(FrameSource):
+    """A live camera: reopen with backoff when lost, count missed frames from timestamps.
+
+    Parameters
+    ----------
+    device : object with ``open()``, ``read() -> (ok, image, t_ns | None)``, ``close()``
+    clock : callable returning seconds (monotonic), injectable for tests
+    now_ns : callable returning CLOCK_REALTIME ns, injectable for tests
+    sleep : callable(seconds)
+    """
+
+    live = True
+
+    def __init__(self, spec: str, device, rate_hz: float, stall_s: float = STALL_S,
+                 backoff_s=BACKOFF_S, clock=time.monotonic, now_ns=time.time_ns,
+                 sleep=time.sleep):
+        super().__init__(spec, rate_hz)
+        self.device = device
+        self.stall_s = stall_s
+        self.backoff_s = tuple(backoff_s)
+        self.clock, self.now_ns, self.sleep = clock, now_ns, sleep
+        self.period_ns = 1e9 / self.rate_hz
+        self.index = -1
+        self.last_t_ns = None
+        self.reopens = 0
+        self.lost_events = 0
+        self._attempt = 0
+        self._retry_at = 0.0
+        self._open = False
+        self._last_frame_clock = None
+        self.state = "lost"
+        self._try_open(first=True)
+
+    def _try_open(self, first=False) -> None:
+        try:
+            self.device.open()
+        except DeviceError as e:
+            if first:
+                raise
+            self._schedule_retry(str(e))
+            return
+        self._open = True
+        self.state = "ok"
+        self._attempt = 0
+        self._last_frame_clock = self.clock()
+        if not first:
+            self.reopens += 1
+            log.info("%s: camera back", self.spec)
+
+    def _schedule_retry(self, why: str) -> None:
+        delay = self.backoff_s[min(self._attempt, len(self.backoff_s) - 1)]
+        self._attempt += 1
+        self._retry_at = self.clock() + delay
+        self.last_error = why
+        log.warning("%s: %s; retry in %.1f s", self.spec, why, delay)
+
+    def _lose(self, why: str) -> None:
+        if self.state != "lost":
+            self.lost_events += 1
+        self.state = "lost"
+        try:
+            self.device.close()
+        finally:
+            self._open = False
+        self._schedule_retry(why)
+
+    def read(self) -> Frame | None:
+        if not self._open:
+            wait = self._retry_at - self.clock()
+            if wait > 0:
+                self.sleep(min(wait, 0.1))
+                return None
+            self._try_open()
+            if not self._open:
+                return None
+        ok, img, t_ns = self.device.read()
+        if not ok:
+            if self.clock() - self._last_frame_clock > self.stall_s:
+                self._lose("no frame for %.1f s (stalled or unplugged)" % self.stall_s)
+            else:
+                self.sleep(0.001)
+            return None
+        self._last_frame_clock = self.clock()
+        if t_ns is None:
+            t_ns = self.now_ns()
+        dropped = 0
+        if self.last_t_ns is not None:
+            gap = (t_ns - self.last_t_ns) / self.period_ns
+            dropped = max(0, int(round(gap)) - 1)
+        self.index += 1 + dropped
+        self.last_t_ns = t_ns
+        try:
+            gray, color = to_gray(img)
+        except ValueError as e:
+            self.last_error = str(e)
+            return Frame(self.index, int(t_ns), np.zeros((0, 0), np.uint8), dropped)
+        return Frame(self.index, int(t_ns), np.ascontiguousarray(gray), dropped, color)
+
+    def close(self) -> None:
+        self.device.close()
+        self._open = False
+        self.state = "ended"
+
+
+def open_source(spec: str, *, width: int = 640, height: int = 480, fps: float = 60.0,
+                rate_hz: float | None = None, pixel_format: str = "GREY",
+                exposure: float = -1.0, gain: float = -1.0, camera: str = "cam",
+                paced: bool = False) -> FrameSource:
+    """The :class:`FrameSource` of a SPEC §2 source string.
+
+    ``rate_hz`` (default ``fps``) numbers offline frames; ``paced`` makes ``sim:`` deliver frames
+    at camera speed (the node does, ``lumocap detect`` does not).
+
+    Raises
+    ------
+    InputError
+        Unknown scheme, missing file, no matching image, unknown pixel format.
+    DeviceError
+        A camera that cannot be opened.
+    """
+    if not isinstance(spec, str) or ":" not in spec:
+        raise InputError(f"source {spec!r}: expected v4l2:/dev/videoN, video:PATH, images:GLOB, "
+                         "sim:SPEC or replay:SESSION")
+    scheme, _, rest = spec.partition(":")
+    rate = float(rate_hz or fps)
+    if not rate > 0 or not math.isfinite(rate):
+        raise InputError(f"source {spec}: rate must be positive, got {rate}")
+    if scheme == "v4l2":
+        dev = V4L2Device(rest, width, height, fps, pixel_format, exposure, gain)
+        return LiveSource(spec, dev, fps)
+    if scheme == "video":
+        return VideoSource(rest, rate)
+    if scheme == "images":
+        return ImagesSource(rest, rate)
+    if scheme == "sim":
+        return SimSource(rest, camera, rate, paced=paced)
+    if scheme == "replay":
+        return ReplaySource(rest, camera, rate_hz)
+    raise InputError(f"source {spec!r}: unknown scheme {scheme!r} (v4l2, video, images, sim, "
+                     "replay)")
