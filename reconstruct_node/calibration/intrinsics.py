@@ -301,7 +301,7 @@ def fit_intrinsics(uv: list[np.ndarray], obj: list[np.ndarray], size: tuple[int,
         S[offs[v]:offs[v + 1], ni + 6 * v: ni + 6 * v + 6] = 1
     p0 = np.r_[intr0, np.concatenate(poses)]
     sol = least_squares(fun, p0, jac_sparsity=S.tocsr(), method="trf", x_scale="jac",
-                        xtol=1e-12, ftol=1e-12, max_nfev=200)
+                        xtol=1e-10, ftol=1e-10, max_nfev=100)
     r = sol.fun
     per_view = [r[offs[v]:offs[v + 1]].reshape(-1, 2) for v in range(V)]
     return sol.x[:ni], sol.x[ni:].reshape(V, 6), per_view

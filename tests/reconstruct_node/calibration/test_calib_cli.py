@@ -1,0 +1,83 @@
+"""``lumocap calibrate wand|floor`` on sessions: synthetic (always) and simulated (builtin:wand)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.calibration import Calibration, load_calibration, save_calibration
+from reconstruct_node.calibration import synthetic as S
+
+
+def _sessions(tmp_path, frames=900):
+    rig = S.default_rig()
+    rng = np.random.default_rng(21)
+    ends = S.wand_motion(frames, rng=rng)
+    uv = S.shuffle_ends(S.observe(rig, ends, 0.1, rng))
+    dots = S.dots_lists(uv)
+    for c in range(len(rig)):  # a few dropped frames
+        for f in rng.choice(frames, 10, replace=False):
+            dots[c][f] = None
+    S.write_dots_session(tmp_path / "wand", rig, dots)
+    tri = np.broadcast_to(np.array([[0, 0, 0], [1.5, 0, 0], [0, 1.0, 0.0]]), (120, 3, 3)).copy()
+    S.write_dots_session(tmp_path / "tri", rig, S.dots_lists(S.observe(rig, tri, 0.1, rng)))
+    save_calibration(Calibration(S.intrinsics_only(rig), "floor"), tmp_path / "intr.toml")
+    return rig
+
+
+def test_wand_then_floor_cli(run_cli, tmp_path):
+    rig = _sessions(tmp_path)
+    cp = run_cli("calibrate", "wand", "--session", tmp_path / "wand", "--rod-length", "1.5",
+                 "--calibration", tmp_path / "intr.toml", "--out", tmp_path / "wand.toml",
+                 "--json", tmp_path / "wand.json", timeout=120)
+    assert "rod 1500.0" in cp.stdout and "ray residual" in cp.stdout
+    assert "bundle adjustment" in cp.stderr  # progress
+    s = json.loads((tmp_path / "wand.json").read_text())
+    assert s["world"] == "camera:cam1" and s["quality"]["rod_std_m"] < 2e-3
+    assert all(Path(p).is_file() for p in s["plots"])
+    cal = load_calibration(tmp_path / "wand.toml")
+    assert cal.world == "camera:cam1"
+    assert cal.camera("cam2").quality["wand_reprojection_rms_px"] < 0.3
+    cp = run_cli("calibrate", "floor", "--session", tmp_path / "tri", "--triangle", "1.5x1.0",
+                 "--calibration", tmp_path / "wand.toml", "--out", tmp_path / "floor.toml",
+                 "--json", tmp_path / "floor.json", timeout=60)
+    fl = load_calibration(tmp_path / "floor.toml")
+    assert fl.world == "floor"
+    dc, da = S.pose_errors(fl.cameras, rig)
+    assert dc.max() < 1e-3 and da.max() < 0.02, (dc, da)
+    assert Path(json.loads((tmp_path / "floor.json").read_text())["plots"][0]).is_file()
+
+
+def test_wand_cli_errors_exit_2_and_name_the_problem(run_cli, tmp_path):
+    rig = _sessions(tmp_path, frames=200)
+    save_calibration(Calibration(S.intrinsics_only(rig)[:3], "floor"), tmp_path / "three.toml")
+    cp = run_cli("calibrate", "wand", "--session", tmp_path / "wand", "--rod-length", "1.5",
+                 "--calibration", tmp_path / "three.toml", "--out", tmp_path / "o.toml", check=False)
+    assert cp.returncode == 2 and "no camera ['cam4']" in cp.stderr
+    cp = run_cli("calibrate", "wand", "--session", tmp_path / "nope", "--rod-length", "1.5",
+                 "--calibration", tmp_path / "intr.toml", "--out", tmp_path / "o.toml", check=False)
+    assert cp.returncode == 2 and "not a directory" in cp.stderr
+    cp = run_cli("calibrate", "floor", "--session", tmp_path / "tri", "--triangle", "1.5x1.0",
+                 "--calibration", tmp_path / "intr.toml", "--out", tmp_path / "o.toml", check=False)
+    assert cp.returncode == 2 and "calibrate wand` first" in cp.stderr
+    assert not (tmp_path / "o.toml").exists()
+
+
+@pytest.mark.slow
+def test_simulated_studio_end_to_end(run_cli, tmp_path):
+    """The simulator's builtin:wand and builtin:triangle sessions through both steps."""
+    run_cli("simulate", "--motion", "builtin:wand", "--seconds", "20", "--noise", "0.1",
+            "--out", tmp_path / "w", timeout=120)
+    run_cli("simulate", "--motion", "builtin:triangle", "--seconds", "1", "--noise", "0.1",
+            "--out", tmp_path / "t", timeout=120)
+    truth = load_calibration(tmp_path / "w" / "ground_truth" / "calibration.toml")
+    save_calibration(Calibration(S.intrinsics_only(truth.cameras), "floor"), tmp_path / "i.toml")
+    run_cli("calibrate", "wand", "--session", tmp_path / "w", "--rod-length", "1.5",
+            "--calibration", tmp_path / "i.toml", "--out", tmp_path / "wand.toml", timeout=120)
+    run_cli("calibrate", "floor", "--session", tmp_path / "t", "--triangle", "1.5x1.0",
+            "--calibration", tmp_path / "wand.toml", "--out", tmp_path / "floor.toml", timeout=60)
+    est = load_calibration(tmp_path / "floor.toml")
+    dc, da = S.pose_errors([est.camera(c.id) for c in truth.cameras], truth.cameras)
+    assert dc.max() < 2e-3 and da.max() < 0.03, (dc, da)
