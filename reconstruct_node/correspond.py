@@ -414,12 +414,15 @@ class Grouper:
 
         # lone segments: attach to candidates, then pair among themselves, then attach again
         for rnd in range(2):
+            changed = False
             lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
             if lone and est:
-                self._attach(t, lone, where, dirs, g, est, xyz, merged)
+                changed |= self._attach(t, lone, where, dirs, g, est, xyz, merged)
             lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
             if rnd == 0 and len(lone) >= 2:
-                self._pair(t, lone, where, dirs, g, merged)
+                changed |= self._pair(t, lone, where, dirs, g, merged)
+            if not changed:
+                break
             g = groups()
             est = [tid for tid, d in g.items() if len(d) >= 2]
             est, X, D, xyz, _ = check(est, g, refine=False)
@@ -537,16 +540,19 @@ class Grouper:
             if same.sum() > 1:
                 ok[i] = False
         # with the dot added, every ray must pass within attach_m of the new point
-        for i in np.flatnonzero(ok):
-            tid = est[best[i]]
-            xy_ = np.full((self.C, 1, 2), np.nan)
-            dd = np.full((self.C, 1, 3), np.nan)
-            for c, s_ in list(g[tid].items()) + [(int(cams[i]), lone[i])]:
-                xy_[c, 0] = self._xy_of(s_, where)
-                dd[c, 0] = dirs[c][where[s_][1]]
-            X = triangulate_nview(self.Rt, xy_)[0]
-            if not np.nanmax(point_ray_distance(self.centers, dd[:, 0], X)) < r.attach_m:
-                ok[i] = False
+        cand = np.flatnonzero(ok)
+        if len(cand) == 0:
+            return False
+        xy_ = np.full((self.C, len(cand), 2), np.nan)
+        dd = np.full((self.C, len(cand), 3), np.nan)
+        for n_, i in enumerate(cand):
+            for c, s_ in list(g[est[best[i]]].items()) + [(int(cams[i]), lone[i])]:
+                xy_[c, n_] = self._xy_of(s_, where)
+                dd[c, n_] = dirs[c][where[s_][1]]
+        Xc = triangulate_nview(self.Rt, xy_)
+        dm = np.nanmax(point_ray_distance(self.centers[:, None, :], dd, Xc[None]), axis=0)
+        ok[cand[~(dm < r.attach_m)]] = False
+        linked = False
         for i in np.flatnonzero(ok):
             s = lone[i]
             tid = est[best[i]]
@@ -568,6 +574,8 @@ class Grouper:
             gd[cams[i]] = s
             g[new] = gd
             est[best[i]] = new
+            linked = True
+        return linked
 
     def predicted(self, t: int) -> tuple[list[int], np.ndarray]:
         """Threads seen as points recently and their extrapolated positions at frame t."""
@@ -727,6 +735,7 @@ class Grouper:
             by_cam.setdefault(where[s][0], []).append(s)
         cams = sorted(by_cam)
         used: set = set()
+        linked = False
         for ia, ca in enumerate(cams):
             for cb in cams[ia + 1:]:
                 A = [s for s in by_cam[ca] if s not in used]
@@ -759,6 +768,8 @@ class Grouper:
                         continue
                     used.update((sa, sb))
                     self.counters["pairs_linked"] += 1
+                    linked = True
+        return linked
 
     def _safe_pairs(self, M: np.ndarray) -> list[tuple[int, int]]:
         """Rows/columns of error matrix M whose best is < accept_m and second > ambiguity_m."""

@@ -1,0 +1,179 @@
+"""``reconstruct-node``: the live 3-D reconstruction and labelling node (SPEC §1, §3).
+
+Subscribes to the ``dots/`` stream of every camera of the studio config,
+validates every message with :func:`common.messages.decode` (bad ones are
+counted in ``rejected`` and logged, never fatal), assembles studio frames
+(:class:`~reconstruct_node.live.FrameAssembler`: trigger-aligned counters, or
+timestamps within ``tolerance_ms``, released when all cameras are in or after
+``wait_ms``), reconstructs and labels them
+(:class:`~reconstruct_node.live.LiveReconstructor`) and publishes
+``markers/<studio>`` with ``latency_ns`` plus a 1 Hz ``status/reconstruct``
+heartbeat.  The calibration is ``--calibration`` or ``[reconstruct]
+calibration``.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+from common.errors import InputError
+
+log = logging.getLogger("reconstruct-node")
+POLL_MS = 2
+
+
+class ReconstructNode:
+    """Everything the node does, without sockets: feed payloads, get payloads back."""
+
+    def __init__(self, cfg, calibration, src: str = "reconstruct"):
+        import numpy as np
+
+        from .correspond import MatchRules
+        from .live import FrameAssembler, LiveReconstructor
+        from .segments import SegmentRules
+
+        sec = cfg.reconstruct
+        ids = [c.id for c in cfg.cameras]
+        missing = [i for i in ids if i not in calibration.ids]
+        cams = [calibration.camera(i) for i in ids if i in calibration.ids]
+        if len(cams) < 2:
+            raise InputError(f"calibration has {len(cams)} of the studio's cameras {ids} "
+                             f"(calibrated: {calibration.ids}); need at least 2")
+        for c in cams:
+            if not c.has_extrinsics:
+                raise InputError(f"calibration: camera {c.id} has no extrinsics (rvec/tvec)")
+        if missing:
+            log.warning("cameras %s are not calibrated: their dots are ignored", missing)
+        self.np = np
+        self.studio = cfg.studio.name
+        self.src = src
+        self.asm = FrameAssembler([c.id for c in cams], cfg.studio.rate_hz, sec.sync,
+                                  sec.wait_ms, sec.tolerance_ms)
+        self.rec = LiveReconstructor(cams, SegmentRules.from_config(sec),
+                                     MatchRules.from_config(sec), start_pose=sec.start_pose,
+                                     interpolate=sec.interpolate == "on")
+        self.interpolate = sec.interpolate
+        self.seq = 0
+        self.rejected = 0
+        self.ignored = 0
+        self.last_frame = None
+        self.lost = 0
+
+    def feed(self, topic: str, payload: bytes, now_ns: int) -> None:
+        """One received message; raises MessageError for an invalid one."""
+        from common.messages import decode
+
+        msg = decode(payload, "dots")
+        if topic != f"dots/{msg['cam']}":
+            self.ignored += 1
+            return
+        self.asm.add(msg, now_ns)
+
+    def step(self, now_ns: int | None = None) -> list[tuple[str, bytes, int]]:
+        """Process every releasable frame: ``[(topic, payload, latency_ns), ...]``."""
+        from .live import markers_payload, markers_topic
+
+        now = time.time_ns() if now_ns is None else now_ns
+        out = []
+        for k, msgs in self.asm.ready(now):
+            uv = {c: m["dots"] for c, m in msgs.items()}
+            t_ns = max(m["t_ns"] for m in msgs.values())
+            dt = None
+            if self.interpolate != "off" and self.asm.t_ref is not None:
+                dt = -self.asm.offset_frames
+                self.rec.interpolate = self.interpolate == "on" or bool(
+                    self.np.abs(dt).max() > 0.05)
+            fr = self.rec.step(k, uv, dt, t_ns)
+            if self.last_frame is not None and k > self.last_frame + 1:
+                self.lost += k - self.last_frame - 1
+            self.last_frame = k
+            pub_ns = time.time_ns() if now_ns is None else now_ns
+            payload = markers_payload(fr, self.src, self.seq, pub_ns)
+            self.seq += 1
+            out.append((markers_topic(self.studio), payload, pub_ns - t_ns))
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="reconstruct-node", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", required=True, help="studio.toml")
+    ap.add_argument("--calibration", help="calibration TOML (overrides [reconstruct] calibration)")
+    ap.add_argument("--publish", help="override [reconstruct] publish")
+    ap.add_argument("--max-seconds", type=float, default=0.0,
+                    help="stop after this many seconds (0: run until SIGINT/SIGTERM)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO,
+                        format="%(asctime)s reconstruct-node %(levelname)s %(message)s")
+    from common.calibration import load_calibration
+    from common.config import load_config
+    from common.messages import MessageError
+    from common.transport import Heartbeat, Publisher, Subscriber, install_signal_handlers
+
+    try:
+        cfg = load_config(args.config)
+        cal_path = args.calibration or cfg.reconstruct.calibration
+        if not cal_path:
+            raise InputError(f"{args.config}: no calibration (give --calibration or "
+                             "[reconstruct] calibration)")
+        if not Path(cal_path).is_absolute() and not Path(cal_path).exists():
+            cal_path = str(Path(args.config).parent / cal_path)
+        node = ReconstructNode(cfg, load_calibration(cal_path))
+    except InputError as e:
+        print(f"reconstruct-node: error: {e}", file=sys.stderr)
+        return 2
+    sec = cfg.reconstruct
+    stop = install_signal_handlers()
+    pub = Publisher(args.publish or sec.publish, bind=sec.bind or None)
+    sub = Subscriber([c.publish for c in cfg.cameras if c.id in node.asm.index],
+                     [f"dots/{c}" for c in node.asm.cam_ids])
+    hb = Heartbeat("reconstruct", "reconstruct")
+    hb.state = "running"
+    log.info("subscribed to %d cameras, publishing markers/%s on %s", len(node.asm.cam_ids),
+             node.studio, args.publish or sec.publish)
+    t_end = time.monotonic() + args.max_seconds if args.max_seconds > 0 else None
+    try:
+        while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            try:
+                got = sub.recv(POLL_MS)
+            except MessageError as e:
+                hb.reject(e)
+                log.warning("rejected a message: %s", e)
+                got = None
+            while got is not None:
+                topic_, payload = got
+                try:
+                    node.feed(topic_, payload, time.time_ns())
+                except MessageError as e:
+                    hb.reject(e)
+                    log.warning("rejected %s: %s", topic_, e)
+                try:
+                    got = sub.recv(0)
+                except MessageError as e:
+                    hb.reject(e)
+                    got = None
+            try:
+                for tp, payload, lat in node.step():
+                    pub.send(tp, payload)
+                    hb.item(lat / 1e6)
+            except Exception as e:  # a bug on one frame must not kill the node
+                hb.error(e)
+                log.exception("frame failed")
+            hb.dropped = node.asm.counters["late"] + node.lost
+            hb.extra = {"frames": node.seq, "incomplete": node.asm.counters["incomplete"],
+                        "late": node.asm.counters["late"], "lost": node.lost}
+            hb.publish_if_due(pub)
+    finally:
+        hb.state = "stopped"
+        try:
+            pub.send(hb.topic, hb.payload())
+        finally:
+            sub.close()
+            pub.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

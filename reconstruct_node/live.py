@@ -1,0 +1,217 @@
+"""Live reconstruction: studio-frame assembly and incremental reconstruction + labelling.
+
+:class:`FrameAssembler` groups the cameras' ``dots`` messages into studio
+frames — by trigger-aligned frame counters (``frame - trigger``) when the
+messages carry a trigger, otherwise by timestamps, ``round((t_ns - t_ref) /
+period)`` with ``t_ref`` the first message's time — and releases a frame when
+every camera is in, or when ``wait_ns`` has passed since its first message
+arrived (a dead or late camera never stalls the stream).  A message for a
+frame already released is counted ``late`` and dropped.
+
+:class:`LiveReconstructor` runs the offline stages incrementally: each frame
+extends the 2-D segments, groups them (overlap tests see the past only),
+labels threads (:class:`~reconstruct_node.label.Labeller`, initial labelling
+at the first frame where all 18 markers are reconstructed) and returns the
+``markers`` message fields.  :func:`markers_payload` encodes it (SPEC §3).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.conventions import MARKERS
+from common.messages import encode, topic
+
+from .correspond import Grouper, MatchRules, SegmentTable
+from .label import Labeller, LabelRules
+from .offline import rays_of, shift_to_studio_time
+from .segments import SegmentRules, SegmentTracker
+
+
+class FrameAssembler:
+    """Studio frames from per-camera messages.
+
+    Parameters
+    ----------
+    cam_ids : list of str
+    rate_hz : float
+    sync : ``"trigger"``, ``"timestamp"`` or ``"auto"`` (trigger when a message has one)
+    wait_ms : float
+        Longest wait for the missing cameras of a frame after its first message.
+    tolerance_ms : float
+        Timestamp mode: a message farther than this from the studio grid is
+        counted ``off_grid`` (still placed on the nearest slot).
+    """
+
+    def __init__(self, cam_ids, rate_hz: float, sync: str = "auto", wait_ms: float = 30.0,
+                 tolerance_ms: float = 4.0):
+        if sync not in ("trigger", "timestamp", "auto"):
+            raise ValueError(f"sync must be trigger|timestamp|auto, got {sync!r}")
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        self.cam_ids = list(cam_ids)
+        self.index = {c: i for i, c in enumerate(self.cam_ids)}
+        self.period_ns = 1e9 / rate_hz
+        self.sync = sync
+        self.wait_ns = wait_ms * 1e6
+        self.tol_ns = tolerance_ms * 1e6
+        self.t_ref: float | None = None
+        self.pending: dict[int, dict] = {}  # studio index -> {"first": ns, "msgs": {cam: msg}}
+        self.next_index: int | None = None  # smallest index not yet released
+        self.counters = {"late": 0, "duplicate": 0, "off_grid": 0, "incomplete": 0,
+                         "unknown_camera": 0}
+        self.offset_frames = np.zeros(len(self.cam_ids))  # running mean, timestamp mode
+        self._n_off = np.zeros(len(self.cam_ids))
+
+    def studio_index(self, msg: dict) -> int:
+        if (self.sync == "trigger" or (self.sync == "auto" and msg["trigger"] >= 0)) \
+                and msg["trigger"] >= 0:
+            return int(msg["frame"] - msg["trigger"])
+        t = float(msg["t_ns"])
+        if self.t_ref is None:
+            self.t_ref = t
+        k = int(round((t - self.t_ref) / self.period_ns))
+        off = t - (self.t_ref + k * self.period_ns)
+        if abs(off) > self.tol_ns:
+            self.counters["off_grid"] += 1
+        i = self.index[msg["cam"]]
+        self._n_off[i] += 1
+        self.offset_frames[i] += (off / self.period_ns - self.offset_frames[i]) / self._n_off[i]
+        return k
+
+    def add(self, msg: dict, now_ns: int) -> None:
+        cam = msg["cam"]
+        if cam not in self.index:
+            self.counters["unknown_camera"] += 1
+            return
+        k = self.studio_index(msg)
+        if self.next_index is not None and k < self.next_index:
+            self.counters["late"] += 1
+            return
+        slot = self.pending.setdefault(k, {"first": now_ns, "msgs": {}})
+        if cam in slot["msgs"]:
+            self.counters["duplicate"] += 1
+            return
+        slot["msgs"][cam] = msg
+
+    def ready(self, now_ns: int) -> list[tuple[int, dict]]:
+        """Frames to process now, in order: complete ones, and those waited for long enough."""
+        out = []
+        while self.pending:
+            k = min(self.pending)
+            slot = self.pending[k]
+            complete = len(slot["msgs"]) == len(self.cam_ids)
+            newer_complete = any(len(s["msgs"]) == len(self.cam_ids)
+                                 for kk, s in self.pending.items() if kk > k)
+            if complete or now_ns - slot["first"] >= self.wait_ns or newer_complete:
+                if not complete:
+                    self.counters["incomplete"] += 1
+                del self.pending[k]
+                self.next_index = k + 1
+                out.append((k, slot["msgs"]))
+            else:
+                break
+        return out
+
+
+@dataclass
+class LiveFrame:
+    frame: int
+    xyz_m: np.ndarray  # (18, 3)
+    residual_m: np.ndarray  # (18,)
+    support: np.ndarray  # (18,)
+    unlabeled_m: np.ndarray  # (K, 3)
+    t_ns: int  # newest contributing capture time
+    n_cameras: int
+
+
+class LiveReconstructor:
+    """Incremental reconstruction and labelling, one studio frame at a time."""
+
+    def __init__(self, cameras, seg_rules: SegmentRules | None = None,
+                 match_rules: MatchRules | None = None, label_rules: LabelRules | None = None,
+                 start_pose: str = "auto", interpolate: bool = False,
+                 keep_frames: int = 600):
+        self.cameras = list(cameras)
+        self.ids = [c.id for c in self.cameras]
+        self._sid = [0]
+        self.trackers = [SegmentTracker(seg_rules, self._sid) for _ in self.cameras]
+        self.table = SegmentTable()
+        self.grouper = Grouper(self.cameras, match_rules, self.table)
+        self.labeller = Labeller(label_rules, start_pose=start_pose)
+        self.interpolate = interpolate
+        self.keep_frames = keep_frames
+        self.t = -1
+        self._alias: dict[int, int] = {}
+
+    def step(self, frame: int, uv_by_cam: dict, dt_frames=None, t_ns: int = 0) -> LiveFrame:
+        """Reconstruct one studio frame.
+
+        Parameters
+        ----------
+        frame : int
+            Studio frame index (reported as is).
+        uv_by_cam : dict cam id -> (N, 2|3) ndarray
+            Dots of the cameras that delivered this frame (others: none).
+        dt_frames : (C,) array, optional
+            Studio time minus each camera's exposure time (frames), used when
+            ``interpolate`` is on.
+        t_ns : int
+            Newest contributing capture time.
+        """
+        self.t += 1
+        t = self.t
+        sids, xys, ds = [], [], []
+        for c, cam in enumerate(self.cameras):
+            uv = uv_by_cam.get(cam.id)
+            uv = np.zeros((0, 2)) if uv is None else np.asarray(uv, float).reshape(len(uv), -1)[:, :2]
+            s = self.trackers[c].step(uv)
+            xy, d = rays_of(cam, uv)
+            self.table.add(t, c, s, xy, d)
+            sids.append(s)
+            xys.append(xy)
+            ds.append(d)
+        if self.interpolate and dt_frames is not None:
+            xys, ds = shift_to_studio_time(self.table, sids, xys, ds, self.cameras, dt_frames, t)
+        fr = self.grouper.step(t, sids, xys, ds)
+        st = self.labeller.state
+        for keep, gone in fr.merged:  # a merged thread keeps its label
+            if gone in st.label_of and keep not in st.label_of:
+                st.label_of[keep] = st.label_of.pop(gone)
+            else:
+                st.label_of.pop(gone, None)
+        lab = self.labeller.step(t, fr.tids, fr.xyz_m)
+        M = len(MARKERS)
+        xyz = np.full((M, 3), np.nan)
+        res = np.full(M, np.nan)
+        sup = np.zeros(M, np.int64)
+        ok = lab >= 0
+        xyz[lab[ok]] = fr.xyz_m[ok]
+        res[lab[ok]] = fr.residual_m[ok]
+        sup[lab[ok]] = fr.support[ok]
+        if t % 120 == 0 and t > self.keep_frames:
+            self.table.forget_before(t - self.keep_frames)
+            lo = t - self.keep_frames
+            for u in list(self.grouper.point_frames):
+                pf = self.grouper.point_frames[u]
+                if pf and max(pf) < lo:
+                    del self.grouper.point_frames[u]
+            self.grouper._failed = {k: v for k, v in self.grouper._failed.items() if v >= lo}
+        return LiveFrame(frame, xyz, res, sup, fr.xyz_m[~ok].reshape(-1, 3), t_ns,
+                         sum(1 for c in self.ids if c in uv_by_cam))
+
+
+def markers_payload(fr: LiveFrame, src: str, seq: int, now_ns: int | None = None) -> bytes:
+    """The ``markers`` message of a frame (SPEC §3), ``latency_ns`` = now - newest capture."""
+    now = time.time_ns() if now_ns is None else now_ns
+    sup = np.clip(fr.support, 0, 65535)
+    return encode("markers", src, seq, int(fr.t_ns), frame=int(fr.frame), labels=list(MARKERS),
+                  xyz_m=fr.xyz_m.astype("<f4"), residual_m=fr.residual_m.astype("<f4"),
+                  support=sup.astype("<u2"), unlabeled_m=fr.unlabeled_m.astype("<f4"),
+                  latency_ns=int(now - fr.t_ns))
+
+
+def markers_topic(studio: str) -> str:
+    return topic("markers", studio)
