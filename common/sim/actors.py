@@ -53,19 +53,19 @@ BUILTIN = ("walk", "look", "reach", "wand", "triangle")
 # --- body dimensions (m) of a 1.75 m actor -----------------------------------
 HIP_HALF_W = 0.09       # hip joint centres, lateral
 THIGH, SHANK = 0.45, 0.44
-ANKLE_H, TOE_H = 0.08, 0.03
+ANKLE_H, TOE_H = 0.07, 0.03
 FOOT_L = 0.16           # ankle marker to toe marker, horizontal
 PELVIS_H = 0.875        # hip joint height standing (legs nearly straight)
 TORSO_L = 0.52          # hip-joint line to shoulder line
-SHO_HALF_W = 0.18
+SHO_HALF_W = 0.155
 UPPER_ARM, FOREARM = 0.29, 0.26
 NECK_PIVOT = 0.08       # above the shoulder line
-STEP_WIDTH = 0.085      # lateral half distance of the footprints
+STEP_WIDTH = 0.09       # lateral half distance of the footprints
 
 # capsule names, in order; radii in CAPSULE_R
-CAPSULES = ("torso", "head", "l_upperarm", "r_upperarm", "l_forearm", "r_forearm",
+CAPSULES = ("pelvis", "chest", "head", "l_upperarm", "r_upperarm", "l_forearm", "r_forearm",
             "l_thigh", "r_thigh", "l_shank", "r_shank", "l_foot", "r_foot")
-CAPSULE_R = np.array([0.13, 0.095, 0.045, 0.045, 0.035, 0.035, 0.065, 0.065, 0.045, 0.045,
+CAPSULE_R = np.array([0.11, 0.13, 0.095, 0.045, 0.045, 0.035, 0.035, 0.065, 0.065, 0.045, 0.045,
                       0.035, 0.035])
 
 
@@ -305,7 +305,7 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
 
     ankle = np.zeros((2, T, 3))
     toe = np.zeros((2, T, 3))
-    P_HEEL, P_TOE = math.radians(28), math.radians(14)
+    P_HEEL, P_TOE = math.radians(35), math.radians(14)
     alpha0 = math.atan2(TOE_H - ANKLE_H, FOOT_L)
     LV = math.hypot(FOOT_L, TOE_H - ANKLE_H)
     for f in (0, 1):
@@ -338,7 +338,7 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
                 a_land = prints[knext] + up * ANKLE_H
                 s = float(_smooth(np.array(tau)))
                 a = a_lo * (1 - s) + a_land * s
-                a = a + up * (0.07 * math.sin(math.pi * tau) ** 1.5)
+                a = a + up * (0.085 * math.sin(math.pi * tau) ** 1.5)
                 pitch = (-P_HEEL) * (1 - s) + P_TOE * s
                 ankle[f, i] = a
                 toe[f, i] = a + foot(alpha0 + pitch, fw)
@@ -360,7 +360,7 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
                     toe[f, i] = toe_c
     # --- pelvis ---------------------------------------------------------------------
     vnorm = np.clip(speed / 1.2, 0.0, 1.0)
-    bob = 0.022 * vnorm * 0.5 * (1 + np.cos(2 * math.pi * phase))  # lowest at heel strike
+    bob = 0.03 * vnorm * 0.5 * (1 + np.cos(2 * math.pi * phase))  # lowest at heel strike
     # the left foot lands when the phase crosses an odd integer, the right at even ones
     sway = -0.025 * np.sin(math.pi * phase) * np.clip(srate / 2.0, 0, 1)  # over the stance foot
     yaw_osc = math.radians(6) * np.cos(math.pi * phase) * vnorm  # forward hip goes forward
@@ -373,8 +373,10 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     # --- upper body frame -------------------------------------------------------------
     pel_psi = psi + yaw_osc
     p_fwd, p_left = _frame_vectors(pel_psi)
-    hip_l = pel + HIP_HALF_W * p_left
-    hip_r = pel - HIP_HALF_W * p_left
+    # pelvic obliquity: the swing side drops (left stance between odd and even phases)
+    obl = (-0.012 * np.sin(math.pi * phase) * vnorm)[:, None] * np.array([0.0, 0.0, 1.0])
+    hip_l = pel + HIP_HALF_W * p_left + obl
+    hip_r = pel - HIP_HALF_W * p_left - obl
     lean = math.radians(4) * vnorm + (upper["lean_rad"] if upper is not None and "lean_rad"
                                       in upper else 0.0)
     tor_psi = psi - 0.8 * yaw_osc + (upper["torso_yaw"] if upper is not None and "torso_yaw"
@@ -392,7 +394,7 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     knee_l = _two_link(hip_l, ankle[0], THIGH, SHANK, p_fwd + 0.1 * p_left)
     knee_r = _two_link(hip_r, ankle[1], THIGH, SHANK, p_fwd - 0.1 * p_left)
     # --- arms: swing against the legs (left arm back when the left heel strikes) ------
-    amp = math.radians(6) + math.radians(22) * vnorm
+    amp = math.radians(6) + math.radians(26) * vnorm
     swing_l = amp * np.cos(math.pi * phase)
     swing_r = -amp * np.cos(math.pi * phase)
     arms = {}
@@ -402,7 +404,7 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
         d_up = (np.cos(sw)[:, None] * down + np.sin(sw)[:, None] * t_fwd)
         d_up = np.cos(abd) * d_up + np.sin(abd) * sgn * t_left
         elb = sho + UPPER_ARM * d_up
-        flex = math.radians(18) + 0.6 * np.maximum(sw, 0.0)  # more flexed when forward
+        flex = math.radians(20) + 0.9 * np.maximum(sw, 0.0)  # more flexed when forward
         d_fo = np.cos(flex)[:, None] * d_up + np.sin(flex)[:, None] * t_fwd
         wri = elb + FOREARM * _unit(d_fo)
         if upper is not None and f"{side}_wrist_target" in upper:
@@ -436,8 +438,8 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     X[:, I["RELB"]] = arms["r"][0] - 0.06 * t_left
     X[:, I["LWRI"]] = arms["l"][1] + 0.05 * t_left
     X[:, I["RWRI"]] = arms["r"][1] - 0.05 * t_left
-    X[:, I["LHIP"]] = hip_l + 0.04 * p_fwd + 0.075 * p_left + 0.05 * up
-    X[:, I["RHIP"]] = hip_r + 0.04 * p_fwd - 0.075 * p_left + 0.05 * up
+    X[:, I["LHIP"]] = hip_l + 0.09 * p_fwd + 0.03 * p_left + 0.07 * up
+    X[:, I["RHIP"]] = hip_r + 0.09 * p_fwd - 0.03 * p_left + 0.07 * up
     X[:, I["LKNE"]] = knee_l + 0.08 * p_fwd + 0.02 * p_left
     X[:, I["RKNE"]] = knee_r + 0.08 * p_fwd - 0.02 * p_left
     X[:, I["LANK"]] = ankle[0] + 0.05 * p_left
@@ -449,7 +451,8 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     A = np.zeros((T, K, 3))
     B = np.zeros((T, K, 3))
     ends = {
-        "torso": (pel + 0.05 * t_up, sho_c - 0.06 * t_up),
+        "pelvis": (pel - 0.06 * p_left, pel + 0.06 * p_left),
+        "chest": (pel + 0.2 * t_up, sho_c - 0.06 * t_up),
         "head": (head_c - 0.03 * h_up, head_c + 0.03 * h_up),
         "l_upperarm": (sho_l, arms["l"][0]), "r_upperarm": (sho_r, arms["r"][0]),
         "l_forearm": (arms["l"][0], arms["l"][1]), "r_forearm": (arms["r"][0], arms["r"][1]),
