@@ -437,3 +437,16 @@ def test_cli_builtin_arm_dispatch(tmp_path):
     s = json.loads((tmp_path / "a.json").read_text())
     assert s["motion"] == "builtin:arm" and "frame/arm" in s["streams"]
     assert (tmp_path / "arm" / "ground_truth").is_dir()
+
+
+@pytest.mark.skipif(not (DATA / "mocaptoolbox_qualisys" / "walk1.trc").is_file(),
+                    reason="real TRC data absent")
+def test_simulate_real_marker_data(tmp_path):
+    from common.sim.session import simulate
+
+    s = simulate(f"c3d:{DATA / 'mocaptoolbox_qualisys' / 'walk1.trc'}", tmp_path / "real",
+                 cameras=2, seconds=1.0, seed=0, progress=False)
+    assert s["frames"] == 60 and s["labels"] == list(MARKERS)
+    md = read_markers(tmp_path / "real" / "ground_truth" / "markers.c3d")
+    assert np.isfinite(md.xyz_m).mean() > 0.95
+    assert min(s["visible_fraction"].values()) > 0.3
