@@ -25,7 +25,8 @@ Conventions of this module
   frames of max - min): a person is taller than wide or deep.  Pass ``up="y"``
   or ``up="z"`` to override.
 * ``first_frame`` is the studio frame index of row 0.  C3D stores it + 1 in its
-  header (SPEC §4); TRC ``Frame#`` and CSV ``frame`` columns hold the studio
+  header (SPEC §4) and, because that field is 16-bit, also in
+  ``TRIAL:ACTUAL_START_FIELD`` (Vicon's two-word form), which reading prefers; TRC ``Frame#`` and CSV ``frame`` columns hold the studio
   frame index + 1 and the studio frame index respectively.
 """
 from __future__ import annotations
@@ -270,6 +271,14 @@ def _read_c3d(path: Path, up: str) -> MarkerData:
     labels = [strip_prefix(s) for s in labels_raw]
     labels, xyz, res, unl = _split_unlabeled(labels, xyz, res)
     first = int(c["header"]["points"]["first_frame"])  # ezc3d: 0-based (file field - 1)
+    # the 16-bit header overflows after 65535 frames; Vicon's TRIAL:ACTUAL_START_FIELD (two
+    # 16-bit words, low then high) holds the whole number when present
+    asf = _param(params, "TRIAL", "ACTUAL_START_FIELD", None)
+    if asf is not None and len(asf) >= 2:
+        full = int(round(float(asf[0]))) + 65536 * int(round(float(asf[1])))
+        low = full % 65536
+        if full >= 1 and (low == (first + 1) % 65536 or low == 0):  # agrees with the header
+            first = full - 1
     return MarkerData(labels, xyz, rate, first, res, unl,
                       meta={"path": str(path), "units": units, "up": up,
                             "labels_raw": labels_raw})
@@ -588,7 +597,12 @@ def _write_c3d(path: Path, data: MarkerData) -> None:
     r[missing] = -1.0
     c["data"]["meta_points"] = {"residuals": r.T[None].copy(),
                                 "camera_masks": np.zeros((7, M, T), dtype=bool)}
-    c["header"]["points"]["first_frame"] = int(data.first_frame)  # ezc3d writes it + 1
+    # header field = studio frame + 1 (ezc3d writes first_frame + 1); it is 16-bit, so the whole
+    # number also goes to TRIAL:ACTUAL_START_FIELD / ACTUAL_END_FIELD as Vicon writes them
+    c["header"]["points"]["first_frame"] = int(data.first_frame) % 65536
+    f1, f2 = int(data.first_frame) + 1, int(data.first_frame) + T
+    c.add_parameter("TRIAL", "ACTUAL_START_FIELD", [f1 % 65536, f1 // 65536])
+    c.add_parameter("TRIAL", "ACTUAL_END_FIELD", [f2 % 65536, f2 // 65536])
     tmp = path.with_name(path.name + ".tmp.c3d")
     c.write(str(tmp))
     tmp.replace(path)

@@ -239,3 +239,10 @@ def test_y_up_real_trc(rel):
     assert np.nanmin(z) > -0.05 and 0.9 < np.nanmax(z) < 1.9
     with pytest.raises(InputError, match="FHEAD"):  # no head markers in these sets
         to_marker_set(d)
+
+
+@pytest.mark.parametrize("first", [0, 65534, 65535, 100000, 300000])
+def test_c3d_first_frame_beyond_16_bits(tmp_path, first):
+    d = MarkerData(["A"], np.ones((3, 1, 3)), 60.0, first)
+    write_markers(tmp_path / "f.c3d", d)
+    assert read_markers(tmp_path / "f.c3d").first_frame == first
