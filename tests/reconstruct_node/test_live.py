@@ -1,0 +1,199 @@
+"""Live reconstruction: frame assembly, the pure node step, and the node as a process."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from common.calibration import Calibration, save_calibration
+from common.config import config_from_dict
+from common.messages import MessageError, decode, encode
+from reconstruct_node.__main__ import ReconstructNode
+from reconstruct_node.live import FrameAssembler
+from reconstruct_node.simdots import project_dots
+
+
+def _walk(seconds=2.0, seed=0):
+    from common.sim.actors import make_actor
+
+    return make_actor("builtin:walk", seconds=seconds, rate_hz=60.0, rng=seed).xyz_m
+
+
+def _rig(n=4):
+    """Cameras all around (the live node labels from the first frame with all 18 markers)."""
+    from common.sim.rig import default_rig
+
+    return default_rig(n, layout="ring").cameras
+
+
+def _dots_msgs(cams, frames, t0_ns=10**18, rate=60.0, trigger=True, offsets_s=None):
+    """(cam index, payload) per camera per frame, in capture order."""
+    out = []
+    for k, fr in enumerate(frames):
+        for c, cam in enumerate(cams):
+            off = 0.0 if offsets_s is None else offsets_s[c]
+            uv = fr[c]
+            d = np.concatenate([uv, np.full((len(uv), 1), 200.0)], axis=1).astype("<f4")
+            t_ns = t0_ns + int(round((k / rate + off) * 1e9))
+            out.append((c, t_ns, encode("dots", f"capture-{cam.id}", k, t_ns, cam=cam.id,
+                                        frame=k + 7, width=cam.width, height=cam.height,
+                                        dots=d, dropped=0, trigger=7 if trigger else -1)))
+    return out
+
+
+def _cfg(cams, ports=None, node_port=None, **rec):
+    return config_from_dict({
+        "studio": {"name": "lab", "rate_hz": 60.0},
+        "camera": [{"id": c.id, "source": "sim:x",
+                    "publish": f"tcp://127.0.0.1:{ports[i] if ports else 6000 + i}"}
+                   for i, c in enumerate(cams)],
+        "reconstruct": {"publish": f"tcp://127.0.0.1:{node_port or 6100}", **rec}})
+
+
+def _msg(cam, frame, t_ns, trigger=-1):
+    return {"cam": cam, "frame": frame, "t_ns": t_ns, "trigger": trigger}
+
+
+def test_assembler_trigger_and_bounded_wait():
+    a = FrameAssembler(["a", "b", "c"], 60.0, "auto", wait_ms=30)
+    now = 0
+    for cam in "ab":
+        a.add(_msg(cam, 5, 0, trigger=5), now)
+    assert a.ready(now) == []  # c missing, not waited long enough
+    a.add(_msg("c", 5, 0, trigger=5), now)
+    ((k, msgs),) = a.ready(now)
+    assert k == 0 and set(msgs) == {"a", "b", "c"}
+    # camera c dies: frame 1 is released after the wait, never stalls
+    a.add(_msg("a", 6, 0, trigger=5), 1_000_000)
+    a.add(_msg("b", 6, 0, trigger=5), 1_000_000)
+    assert a.ready(10_000_000) == []
+    ((k, msgs),) = a.ready(32_000_000)
+    assert k == 1 and set(msgs) == {"a", "b"} and a.counters["incomplete"] == 1
+    a.add(_msg("c", 6, 0, trigger=5), 40_000_000)  # too late now
+    assert a.counters["late"] == 1
+    with pytest.raises(ValueError, match="sync"):
+        FrameAssembler(["a"], 60.0, "genlock")
+
+
+def test_assembler_timestamps_with_offsets():
+    a = FrameAssembler(["a", "b"], 60.0, "timestamp", tolerance_ms=4)
+    p = 1e9 / 60
+    for k in range(5):
+        a.add(_msg("a", k, int(1e12 + k * p)), 0)
+        a.add(_msg("b", 100 + k, int(1e12 + k * p + 0.3 * p)), 0)  # 0.3 frame late
+    got = a.ready(0)
+    assert [k for k, _ in got] == [0, 1, 2, 3, 4]
+    assert all(len(m) == 2 for _, m in got)
+    assert a.offset_frames[1] == pytest.approx(0.3, abs=0.01)
+
+
+def test_node_step_reconstructs_and_labels():
+    cams = _rig(4)
+    xyz = _walk(2.0)
+    frames, _ = project_dots(cams, xyz, noise_px=0.1, seed=2)
+    node = ReconstructNode(_cfg(cams), Calibration(cams))
+    outs = []
+    for c, t_ns, p in _dots_msgs(cams, frames):
+        node.feed(f"dots/{cams[c].id}", p, t_ns + 2_000_000)
+        outs += node.step(t_ns + 2_500_000)
+    assert len(outs) == len(frames)
+    with pytest.raises(MessageError):
+        node.feed("dots/cam1", b"\x93garbage", 0)
+    right = have = 0
+    for topic, payload, lat in outs:
+        m = decode(payload, "markers")
+        assert topic == "markers/lab" and m["latency_ns"] == lat
+        X = np.asarray(m["xyz_m"], float)
+        ok = np.isfinite(X[:, 0])
+        have += ok.sum()
+        right += (np.linalg.norm(X[ok] - xyz[m["frame"]][ok], axis=1) < 0.02).sum()
+    assert have > 0.85 * np.isfinite(xyz[..., 0]).sum()
+    assert right >= 0.999 * have
+    assert node.lost == 0
+
+
+def test_node_rejects_uncalibrated_studio():
+    from common.errors import InputError
+
+    cams = _rig(2)
+    with pytest.raises(InputError, match="need at least 2"):
+        ReconstructNode(_cfg(cams), Calibration(cams[:1]))
+
+
+def test_node_process_replays_a_session(tmp_path, free_port):
+    """reconstruct-node as its own process: dots in on free ports, markers and status out."""
+    from common.transport import Publisher, Subscriber
+
+    cams = _rig(4)
+    xyz = _walk(2.0, seed=0)
+    frames, _ = project_dots(cams, xyz, noise_px=0.1, seed=2)
+    ports = [free_port() for _ in cams]
+    node_port = free_port()
+    cal = tmp_path / "cal.toml"
+    save_calibration(Calibration(cams), cal)
+    studio = tmp_path / "studio.toml"
+    lines = ['[studio]', 'name = "lab"', 'rate_hz = 60.0', '']
+    for i, c in enumerate(cams):
+        lines += ['[[camera]]', f'id = "{c.id}"', 'source = "sim:x"',
+                  f'publish = "tcp://127.0.0.1:{ports[i]}"', '']
+    lines += ['[reconstruct]', f'publish = "tcp://127.0.0.1:{node_port}"',
+              f'calibration = "{cal}"']
+    studio.write_text("\n".join(lines) + "\n")
+    pubs = [Publisher(f"tcp://127.0.0.1:{p}") for p in ports]
+    sub = Subscriber([f"tcp://127.0.0.1:{node_port}"], ["markers/", "status/"])
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "reconstruct_node", "--config", str(studio),
+                             "--max-seconds", "40"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        # wait for the node's first heartbeat: then it is subscribed
+        t_end = time.monotonic() + 20
+        status = None
+        while time.monotonic() < t_end and status is None:
+            got = sub.recv(200)
+            if got and got[0] == "status/reconstruct":
+                status = decode(got[1], "status")
+            assert proc.poll() is None, proc.stderr.read()
+        assert status is not None, "no status/reconstruct heartbeat"
+        time.sleep(0.3)
+        msgs = _dots_msgs(cams, frames, t0_ns=time.time_ns())
+        pubs[0].send("dots/cam1", b"\x81\xa1v\x07")  # a bad payload: counted, not fatal
+        markers = []
+        per = len(cams)
+        for i in range(0, len(msgs), per):
+            for c, _, p in msgs[i:i + per]:
+                pubs[c].send(f"dots/{cams[c].id}", p)
+            time.sleep(1 / 120)
+            while (got := sub.recv(0)) is not None:
+                if got[0].startswith("markers/"):
+                    markers.append(decode(got[1], "markers"))
+        t_end = time.monotonic() + 10
+        last_status = None
+        while time.monotonic() < t_end and (len(markers) < len(frames) or last_status is None
+                                            or last_status["rejected"] < 1):
+            got = sub.recv(200)
+            if got is None:
+                continue
+            if got[0].startswith("markers/"):
+                markers.append(decode(got[1], "markers"))
+            else:
+                last_status = decode(got[1], "status")
+        assert len(markers) >= len(frames) - 2
+        assert last_status is not None and last_status["rejected"] >= 1
+        labelled = sum(int(np.isfinite(np.asarray(m["xyz_m"])[:, 0]).sum()) for m in markers)
+        assert labelled > 0.7 * np.isfinite(xyz[..., 0]).sum()
+        assert all(m["latency_ns"] < 2e9 for m in markers)
+        assert proc.poll() is None
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        for p in pubs:
+            p.close()
+        sub.close()
