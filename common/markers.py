@@ -47,6 +47,9 @@ C3D_POINT_SCALE = -0.1
 #: Largest residual a C3D file can hold at that scale (one byte of 0.1 mm), mm.
 C3D_MAX_RESIDUAL_MM = 255 * abs(C3D_POINT_SCALE)
 
+#: Frames one C3D file holds (16-bit header counts, as ezc3d reads and writes them).
+C3D_MAX_FRAMES = 65535
+
 _UNIT_SCALE = {"mm": 1e-3, "m": 1.0, "cm": 1e-2, "dm": 0.1, "in": 0.0254, "inch": 0.0254}
 _UNLABELED_RE = re.compile(r"^\*\d+$")
 
@@ -579,6 +582,9 @@ def _write_c3d(path: Path, data: MarkerData) -> None:
 
     labels, xyz, res = _all_points(data)
     T, M = xyz.shape[:2]
+    if T > C3D_MAX_FRAMES:
+        raise InputError(f"{path}: {T} frames do not fit a C3D file (at most {C3D_MAX_FRAMES}: "
+                         "its frame counts are 16-bit); write .trc or .csv, or split the take")
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [float(data.rate_hz)]
     c["parameters"]["POINT"]["LABELS"]["value"] = labels

@@ -246,3 +246,9 @@ def test_c3d_first_frame_beyond_16_bits(tmp_path, first):
     d = MarkerData(["A"], np.ones((3, 1, 3)), 60.0, first)
     write_markers(tmp_path / "f.c3d", d)
     assert read_markers(tmp_path / "f.c3d").first_frame == first
+
+
+def test_c3d_too_many_frames_is_a_clear_error(tmp_path):
+    d = MarkerData(["A"], np.zeros((65536, 1, 3)), 60.0)
+    with pytest.raises(InputError, match="do not fit a C3D"):
+        write_markers(tmp_path / "long.c3d", d)
