@@ -50,8 +50,8 @@ def register(sub) -> None:
     w.add_argument("--refine-intrinsics", action="store_true",
                    help="also refine f, c and k1 of every camera in the bundle adjustment")
     w.add_argument("--reference", help="camera whose frame is the world (default: the first)")
-    w.add_argument("--max-frames", type=int, default=2000,
-                   help="wand positions in the bundle adjustment at most (2000; all are used "
+    w.add_argument("--max-frames", type=int, default=4000,
+                   help="wand positions in the bundle adjustment at most (4000; all are used "
                         "for the figures)")
     add_json_option(w)
     w.set_defaults(func=_wand)

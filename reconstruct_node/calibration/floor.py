@@ -154,9 +154,22 @@ def floor_frame(P: np.ndarray, legs_m: tuple[float, float], up_hint_m: np.ndarra
         warnings.append("the triangle lies mirrored: leg B points along -Y of a right-handed, Z-up "
                         "frame; turn it over (leg B 90° counter-clockwise from leg A seen from above)")
     R_f = np.stack([x, y, n])
+    origin = P[o].copy()
+    if not warnings:
+        # least-squares fit of the ideal triangle (Kabsch, no scale): every bulb's error is
+        # averaged into the frame instead of trusting the origin and X bulbs exactly
+        M = np.array([[0.0, 0.0, 0.0], [A, 0.0, 0.0], [0.0, B, 0.0]])
+        Q = P[[o, j, k]]
+        mc, qc = M.mean(0), Q.mean(0)
+        U, _, Vt = np.linalg.svd((M - mc).T @ (Q - qc))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        Rk = Vt.T @ D @ U.T          # Q ~ Rk M + tk
+        if Rk[:, 2] @ n > 0.99:      # same handedness and side as the plain construction
+            R_f = Rk.T
+            origin = qc - Rk @ mc
     figures = {"leg_a_m": float(lj), "leg_b_m": float(lk), "corner_deg": float(angles[o]),
                "leg_a_error_m": float(lj - A), "leg_b_error_m": float(lk - B)}
-    return R_f, P[o].copy(), [o, j, k], figures, warnings
+    return R_f, origin, [o, j, k], figures, warnings
 
 
 def transform_cameras(cameras: list[Camera], R_f: np.ndarray, origin: np.ndarray) -> list[Camera]:
