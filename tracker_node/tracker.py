@@ -83,6 +83,8 @@ class TrackerConfig:
     #: covers, which dilates the binary silhouette by up to half a pixel
     edge_bias_px: float = 0.5
     roi: bool = True  # segment only around the predicted arm while tracking
+    #: residual scale above which a sample's variance grows as (h / c)² (0: off, as the thesis)
+    robust_c: float = 0.2
     impl: str = "numba"
 
 
@@ -220,6 +222,10 @@ class ArmTracker:
             if not ok.any():
                 return x0, P0, 1.0, 0
             R = np.full(len(h), self.cfg.r_sample)
+            if self.cfg.robust_c > 0:
+                # robust weights (beyond the thesis): a sample far off its expected value
+                # sees an occluder, the torso or the other arm, not this arm's edge
+                R *= np.maximum(1.0, (h / self.cfg.robust_c) ** 2)
             xi, Pi, _ = update_implicit(x0, P0, h, C, R, None if it == 0 else xi)
         xi[4:] = np.clip(xi[4:], -THETA_DOT_MAX, THETA_DOT_MAX)
         # the fit at the posterior, to first order from the last linearisation (scale 1):

@@ -1,0 +1,142 @@
+"""Accuracy of the arm tracker on the ``builtin:arm`` sequences (issue 6 targets).
+
+``python -m tracker_node.evaluate [--seconds S] [--width W] [--out DIR] [--img DIR]``
+renders each trajectory as a session, tracks it exactly as ``lumocap
+track-arm`` does (:func:`tracker_node.offline.track`) and prints, per
+sequence: tracking fraction, hand-tip RMS, depth RMS (along the optical
+axis), maximum error, ms per frame, and
+
+* ``repeatability_m`` (reach): the largest per-axis standard deviation of the
+  tracked hand tip over the revisits of the same target (mean of the hold
+  frames of each visit);
+* ``recovery_s`` (occlusion): time from the end of the occlusion to the first
+  of 5 consecutive ``tracking`` frames within 5 cm of the truth;
+* ``lost_frames`` (wave, cross): frames reported ``lost``.
+
+It also runs the velocity-adaptive multi-scale option on the wave and
+writes one PNG plot per sequence to ``--img`` (docs/img by default).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .arm import load_arm
+from .armsim import HOLD_S, write_arm_session
+from .offline import open_frames, plot, score, track
+from .segment import BackgroundModel
+from .tracker import ArmTracker, TrackerConfig
+
+
+def _truth(session: Path):
+    rows = list(csv.DictReader(open(session / "ground_truth" / "arm.csv")))
+    hand = np.array([[float(r[k]) for k in ("hand_x", "hand_y", "hand_z")] for r in rows])
+    occ = np.array([int(r["occluded"]) for r in rows])
+    return hand, occ
+
+
+def run_sequence(session: Path, cfg: TrackerConfig | None = None):
+    from common.calibration import load_calibration
+
+    cam = load_calibration(session / "ground_truth" / "calibration.toml").cameras[0]
+    arm = load_arm(session / "arm.toml")
+    bg = BackgroundModel.from_frames(list(itertools.islice(
+        open_frames(f"replay:{session}", background=True), 60)))
+    tr = ArmTracker(arm, cam, bg, 30.0, cfg)
+    results, spent = track(open_frames(f"replay:{session}"), tr)
+    return results, spent, cam
+
+
+def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img: Path | None,
+             cfg: TrackerConfig | None = None, tag: str = "") -> dict:
+    session = out / f"{traj}-{width}"
+    if not (session / "ground_truth" / "arm.csv").exists():
+        write_arm_session(session, seconds=seconds, trajectory=traj, width=width, height=height,
+                          rng=7)
+    results, spent, cam = run_sequence(session, cfg)
+    hand, occ = _truth(session)
+    s = score(results, hand, cam)
+    states = [r.state for r in results]
+    row = {"sequence": traj + tag, "size": f"{width}x{height}", "frames": len(results),
+           "tracking_fraction": states.count("tracking") / len(states),
+           "lost_frames": states.count("lost"),
+           "hand_rms_m": s["hand_rms_m"], "depth_rms_m": s["depth_rms_m"],
+           "hand_max_m": s["hand_max_m"], "ms_per_frame": spent / len(results) * 1e3}
+    est = np.array([r.joints_m[3] for r in results])
+    t = np.arange(len(results)) / 30.0
+    if traj == "reach":
+        # revisits of the same target: hand-tip targets repeat; group the hold frames
+        # (truth speed ~0) by the target they hold at
+        v = np.linalg.norm(np.gradient(hand, axis=0), axis=1) * 30
+        hold = (v < 0.005) & (t > HOLD_S + 0.5)
+        groups: dict[tuple, list[list[int]]] = {}
+        prev = -2
+        for i in np.flatnonzero(hold):
+            key = tuple(np.round(hand[i], 2))
+            runs = groups.setdefault(key, [])
+            if i != prev + 1 or not runs:
+                runs.append([])
+            runs[-1].append(i)
+            prev = i
+        sds = []
+        for key, runs in groups.items():
+            if len(runs) >= 2:
+                means = np.array([est[r].mean(axis=0) for r in runs])
+                sds.append(means.std(axis=0, ddof=1).max())
+        row["repeatability_m"] = float(max(sds)) if sds else float("nan")
+        row["revisited_targets"] = len(sds)
+    if traj == "occlusion" and occ.any():
+        t_end = t[np.flatnonzero(occ)[-1]] + 1 / 30.0
+        row["occlusion_s"] = float(occ.sum() / 30.0)
+        err = s["hand_err_m"]
+        ok = [(st == "tracking" and e < 0.05) for st, e in zip(states, err)]
+        rec = float("nan")
+        for i in range(np.flatnonzero(occ)[-1] + 1, len(ok) - 4):
+            if all(ok[i:i + 5]):
+                rec = float(t[i] - t_end)
+                break
+        row["recovery_s"] = rec
+    if img is not None:
+        plot(img / f"tracker_{traj}{tag}.png", results, hand, 30.0,
+             title=f"{traj}{tag} {width}x{height}: hand RMS {row['hand_rms_m'] * 100:.1f} cm, "
+                   f"depth RMS {row['depth_rms_m'] * 100:.1f} cm")
+    return row
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tracker_node.evaluate")
+    p.add_argument("--seconds", type=float, default=12.0)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--out", default="/tmp/lumocap-arm-eval")
+    p.add_argument("--img", default=str(Path(__file__).resolve().parents[1] / "docs" / "img"))
+    p.add_argument("--sequences", default="rectangle,reach,wave,cross,occlusion")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    img = Path(args.img) if args.img else None
+    w, h = args.width, args.width * 3 // 4
+    rows = []
+    for traj in args.sequences.split(","):
+        secs = args.seconds if traj in ("rectangle", "reach", "wave") else min(args.seconds, 6.0)
+        print(f"evaluate: {traj} ({secs} s, {w}x{h})", file=sys.stderr, flush=True)
+        rows.append(evaluate(traj, secs, w, h, out, img))
+        if traj == "wave":
+            rows.append(evaluate(traj, secs, w, h, out, img, TrackerConfig(adaptive=True),
+                                 tag="-adaptive"))
+        print(json.dumps(rows[-1]), flush=True)
+    from common.bench import format_table
+
+    print(format_table(rows))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
