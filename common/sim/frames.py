@@ -15,6 +15,9 @@
 * or a session directory written with ``simulate --frames``: its stored
   ``frame/<cam>`` frames are played back.
 
+``offset_s`` (constructor) overrides ``offset_ms``: a capture node passes its
+``[[camera]] time_offset_s`` there.
+
 ``frame_index`` counts from 0 (dropped frames are skipped, so the index jumps);
 ``t_ns = t0_ns + round((frame_index / rate + offset) * 1e9)`` with ``t0_ns``
 given to the constructor (default 0: the capture node adds its clock).
@@ -62,7 +65,7 @@ class SimFrameSource:
     n_frames : int
     """
 
-    def __init__(self, spec: str, cam_id: str, t0_ns: int = 0):
+    def __init__(self, spec: str, cam_id: str, t0_ns: int = 0, offset_s: float | None = None):
         self.spec = spec
         self.cam_id = cam_id
         self.t0_ns = int(t0_ns)
@@ -89,7 +92,8 @@ class SimFrameSource:
         actor_rng, cams_rng = rng.spawn(2)
         self.actor = make_actor(motion, p.get("seconds", 10.0), self.rate_hz, actor_rng)
         render_rng, self._drop_rng, _ = cams_rng.spawn(len(cal.cameras))[ci].spawn(3)
-        self.offset_s = p.get("offset_ms", 0.0) * 1e-3
+        # a studio config's [[camera]] time_offset_s may be passed as offset_s (it wins)
+        self.offset_s = p.get("offset_ms", 0.0) * 1e-3 if offset_s is None else float(offset_s)
         self.exposure_s = p.get("exposure_ms", 0.0) * 1e-3
         self.drop = p.get("drop", 0.0)
         if not 0 <= self.drop < 1:

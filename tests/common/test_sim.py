@@ -378,6 +378,9 @@ def test_sim_frame_source_matches_simulate(walk_session):
     # a session directory plays its stored frames back
     back = list(SimFrameSource(str(out), "cam2"))
     assert len(back) == len(stored) and np.array_equal(back[3][2], got[3][2])
+    k, t_ns, _ = next(iter(SimFrameSource("builtin:walk?seconds=1&offset_ms=3", "cam1",
+                                          t0_ns=10, offset_s=0.005)))
+    assert (k, t_ns) == (0, 10 + 5_000_000)
     with pytest.raises(InputError, match="no camera"):
         SimFrameSource("builtin:walk?seconds=1", "cam9")
     with pytest.raises(InputError, match="unknown parameter"):
