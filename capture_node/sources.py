@@ -389,13 +389,16 @@ class LiveSource(FrameSource):
     clock : callable returning seconds (monotonic), injectable for tests
     now_ns : callable returning CLOCK_REALTIME ns, injectable for tests
     sleep : callable(seconds)
+    raise_on_first : bool
+        Raise :class:`DeviceError` when the first open fails (``lumocap detect``); else start
+        ``lost`` and retry (the node: an unreadable device is a status, not a crash).
     """
 
     live = True
 
     def __init__(self, spec: str, device, rate_hz: float, stall_s: float = STALL_S,
                  backoff_s=BACKOFF_S, clock=time.monotonic, now_ns=time.time_ns,
-                 sleep=time.sleep):
+                 sleep=time.sleep, raise_on_first: bool = True):
         super().__init__(spec, rate_hz)
         self.device = device
         self.stall_s = stall_s
@@ -411,14 +414,15 @@ class LiveSource(FrameSource):
         self._open = False
         self._last_frame_clock = None
         self.state = "lost"
-        self._try_open(first=True)
+        self._try_open(first=True, raise_error=raise_on_first)
 
-    def _try_open(self, first=False) -> None:
+    def _try_open(self, first=False, raise_error=False) -> None:
         try:
             self.device.open()
         except DeviceError as e:
-            if first:
+            if raise_error:
                 raise
+            self.state = "lost"
             self._schedule_retry(str(e))
             return
         self._open = True
@@ -434,7 +438,7 @@ class LiveSource(FrameSource):
         self._attempt += 1
         self._retry_at = self.clock() + delay
         self.last_error = why
-        log.warning("%s: %s; retry in %.1f s", self.spec, why, delay)
+        log.warning("%s; retry in %.1f s", why, delay)
 
     def _lose(self, why: str) -> None:
         if self.state != "lost":

@@ -1,0 +1,276 @@
+"""The capture node: ``capture-node --config studio.toml --camera ID`` (SPEC §1-§3).
+
+Reads one camera (any ``SRC`` of SPEC §2), detects dots in every frame and publishes
+``dots/<cam>`` (one message per frame, also when empty), optionally ``frame/<cam>`` (gray8,
+ycrcb8 or jpeg, every ``frame_decimate``-th frame), and a 1 Hz ``status/capture-<cam>``
+heartbeat (state ``ok``, ``lost`` while a camera is being retried, ``ended`` when an offline
+source is exhausted; ``dropped``, ``rejected`` = bad frames, ``errors``; extra keys
+``overflow``, ``blobs_rejected``, ``frames``, ``trigger``, ``last_error``).  Flags override the
+config.  SIGINT/SIGTERM stop it cleanly.
+
+The per-frame work is :func:`capture_node.pipeline.step`; this module is the poll loop around it.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from common.errors import DeviceError, InputError
+
+log = logging.getLogger("capture_node")
+
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5551"
+LOST_POLL_S = 0.05
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="capture-node", description=__doc__.splitlines()[0])
+    p.add_argument("--config", help="studio TOML")
+    p.add_argument("--camera", required=True, help="camera id")
+    p.add_argument("--source", help="override the camera's source")
+    p.add_argument("--publish", help="endpoint subscribers connect to")
+    p.add_argument("--bind", help="bind address when it differs from --publish")
+    p.add_argument("--width", type=int)
+    p.add_argument("--height", type=int)
+    p.add_argument("--fps", type=float)
+    p.add_argument("--pixel-format", choices=("GREY", "YUYV", "MJPG"))
+    p.add_argument("--exposure", type=float)
+    p.add_argument("--gain", type=float)
+    p.add_argument("--threshold", type=float, help="DN above background; 0 = automatic")
+    p.add_argument("--estimator")
+    p.add_argument("--mask", help="region-of-interest PNG")
+    p.add_argument("--max-dots", type=int)
+    p.add_argument("--frames", choices=("off", "gray8", "ycrcb8", "jpeg"))
+    p.add_argument("--frame-decimate", type=int)
+    p.add_argument("--pace", action="store_true",
+                   help="deliver offline frames (video:, images:, replay:) at --fps like a camera")
+    p.add_argument("--loop", action="store_true", help="with --pace: start again at the end")
+    p.add_argument("--seconds", type=float, default=0.0, help="stop after S seconds (0: never)")
+    p.add_argument("--no-trigger", action="store_true", help="ignore the [trigger] section")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+class Settings:
+    """The camera's settings: config section overridden by flags."""
+
+    def __init__(self, args):
+        from common.config import CameraSection, load_config
+
+        self.cfg = load_config(args.config) if args.config else None
+        if self.cfg is not None:
+            cam = self.cfg.camera(args.camera)
+        else:
+            if not args.source:
+                raise InputError("--source is required without --config")
+            cam = CameraSection(id=args.camera, source=args.source,
+                                publish=args.publish or DEFAULT_ENDPOINT)
+        over = {"source": args.source, "publish": args.publish, "bind": args.bind,
+                "width": args.width, "height": args.height, "fps": args.fps,
+                "pixel_format": args.pixel_format, "exposure": args.exposure, "gain": args.gain,
+                "threshold": args.threshold, "estimator": args.estimator, "mask": args.mask,
+                "max_dots": args.max_dots, "frames": args.frames,
+                "frame_decimate": args.frame_decimate}
+        for k, v in vars(cam).items():
+            setattr(self, k, v)
+        for k, v in over.items():
+            if v is not None:
+                setattr(self, k, v)
+        trig = self.cfg.trigger if self.cfg is not None else None
+        self.trigger = trig if (trig is not None and trig.enabled and not args.no_trigger) else None
+
+
+class PacedSource:
+    """An offline source delivered at ``fps`` like a camera (optionally looping).
+
+    Looping sources are preloaded (at most ``max_frames``) so that reading costs nothing.
+    ``t_ns`` is CLOCK_REALTIME at the frame's due time; the counter goes on across loops.
+    """
+
+    live = True
+
+    def __init__(self, src, fps: float, loop: bool, max_frames: int = 2000):
+        self.src, self.fps, self.loop = src, float(fps), loop
+        self.width, self.height = src.width, src.height
+        self.spec = src.spec
+        self.rate_hz = self.fps
+        self.state = "ok"
+        self.last_error = ""
+        self.frames = None
+        if loop:
+            self.frames = []
+            for f in src:
+                self.frames.append(f)
+                if len(self.frames) >= max_frames:
+                    break
+            if not self.frames:
+                raise InputError(f"{src.spec}: no readable frame to loop over")
+        self.k = 0
+        self.t0 = None  # the clock starts at the first read (after the kernels are loaded)
+
+    def read(self):
+        if self.frames is not None:
+            f0 = self.frames[self.k % len(self.frames)]
+            from .sources import Frame
+
+            f = Frame(self.k, 0, f0.image, f0.dropped if self.k < len(self.frames) else 0,
+                      f0.color)
+        else:
+            f = self.src.read()
+            if f is None:
+                self.state = "ended"
+                return None
+            f.index = self.k + 0
+        if self.t0 is None:
+            self.t0 = time.time_ns()
+        due = self.t0 + int(round(self.k * 1e9 / self.fps))
+        wait = (due - time.time_ns()) * 1e-9
+        if wait > 0:
+            time.sleep(wait)
+        f.t_ns = due
+        self.k += 1
+        return f
+
+    def close(self):
+        self.src.close()
+
+
+def open_node_source(s: Settings, args):
+    """The frame source of the node; a camera that cannot be opened starts ``lost``."""
+    from .sources import LiveSource, V4L2Device, open_source
+
+    spec = s.source
+    if spec.startswith("v4l2:"):
+        dev = V4L2Device(spec[5:], s.width, s.height, s.fps, s.pixel_format, s.exposure, s.gain)
+        # a camera that cannot be opened starts lost and is retried with backoff
+        return LiveSource(spec, dev, s.fps, raise_on_first=False)
+    src = open_source(spec, width=s.width, height=s.height, fps=s.fps, rate_hz=s.fps,
+                      pixel_format=s.pixel_format, exposure=s.exposure, gain=s.gain,
+                      camera=s.id, paced=True)
+    if args.pace and not src.live:
+        src = PacedSource(src, s.fps, args.loop)
+    return src
+
+
+def run(args) -> int:
+    from common.transport import Heartbeat, Publisher, install_signal_handlers
+
+    from .cli import load_mask
+    from .pipeline import make_state, step
+
+    s = Settings(args)
+    mask = load_mask(s.mask, s.width, s.height) if s.mask else None
+    src = open_node_source(s, args)
+    w = src.width or s.width
+    h = src.height or s.height
+    if (w, h) != (s.width, s.height):
+        log.warning("source gives %dx%d, config says %dx%d: using the source's size", w, h,
+                    s.width, s.height)
+        if mask is not None and mask.shape != (h, w):
+            raise InputError(f"mask {s.mask}: {mask.shape[1]}x{mask.shape[0]}, frames {w}x{h}")
+    state = make_state(s.id, w, h, threshold=s.threshold, estimator=s.estimator, mask=mask,
+                       max_dots=s.max_dots, frames=s.frames, frame_decimate=s.frame_decimate)
+    node = f"capture-{s.id}"
+    pub = Publisher(s.publish, bind=s.bind or None)
+    hb = Heartbeat(node, "capture")
+    trig = None
+    if s.trigger is not None:
+        from .trigger import Trigger, TriggerThread
+
+        tcfg = s.trigger
+        trig = TriggerThread(lambda: Trigger(tcfg.vendor_id, tcfg.product_id))
+    stop = install_signal_handlers()
+    # compile/load the kernels before the first frame counts
+    import numpy as np
+
+    state.detector.detect(np.zeros((h, w), np.uint8))
+    end = time.monotonic() + args.seconds if args.seconds > 0 else None
+    log.info("%s: %s -> %s (%dx%d @ %.0f Hz)", node, s.source, s.publish, w, h, s.fps)
+    lat_ms = []
+    try:
+        while not stop.is_set():
+            if end is not None and time.monotonic() >= end:
+                break
+            try:
+                frame = src.read()
+            except Exception as e:  # a source bug must not kill the node
+                hb.error(e)
+                log.exception("source read failed")
+                time.sleep(LOST_POLL_S)
+                frame = None
+            if frame is None:
+                hb.state = src.state
+                if src.last_error:
+                    hb.last_error = src.last_error
+                _status(hb, pub, state, trig)
+                if src.state == "ended":
+                    break
+                continue
+            try:
+                state, msgs = step(state, frame, triggered=trig.fired() if trig else False)
+            except Exception as e:
+                hb.error(e)
+                log.exception("frame %d failed", frame.index)
+                state.pending_dropped += 1
+                continue
+            for tp, payload in msgs:
+                pub.send(tp, payload)
+            if msgs:
+                lat = (time.time_ns() - frame.t_ns) * 1e-6
+                hb.item(lat)
+                lat_ms.append(lat)
+            hb.state = "ok" if src.state == "ok" else src.state
+            _status(hb, pub, state, trig)
+        hb.state = "ended" if src.state == "ended" else "stopped"
+        _status(hb, pub, state, trig, force=True)
+        time.sleep(0.05)
+    finally:
+        src.close()
+        if trig is not None:
+            trig.close()
+        pub.close()
+    if lat_ms:
+        a = np.asarray(lat_ms)
+        log.info("%s: %d frames, dropped %d, bad %d, latency p50 %.3f ms p99 %.3f ms", node,
+                 state.n_frames, state.dropped_total, state.bad_frames,
+                 np.percentile(a, 50), np.percentile(a, 99))
+    print(f"{node}: {state.n_frames} frames, {state.n_dots} dots, dropped {state.dropped_total}, "
+          f"bad frames {state.bad_frames}, overflow {state.overflow_total}", file=sys.stderr)
+    return 0
+
+
+def _status(hb, pub, state, trig, force=False) -> None:
+    hb.dropped = state.dropped_total + state.bad_frames
+    hb.rejected = state.bad_frames
+    hb.extra = {"overflow": int(state.overflow_total),
+                "blobs_rejected": int(state.blobs_rejected_total),
+                "frames": int(state.n_frames), "trigger": int(state.trigger),
+                "camera": state.cam}
+    if state.last_error:
+        hb.last_error = state.last_error
+    if trig is not None and trig.error:
+        hb.extra["trigger_error"] = trig.error
+    if force:
+        pub.send(hb.topic, hb.payload())
+    else:
+        hb.publish_if_due(pub)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return run(args)
+    except (InputError, DeviceError) as e:
+        print(f"capture-node: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # e.g. the endpoint cannot be bound
+        print(f"capture-node: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

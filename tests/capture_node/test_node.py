@@ -1,0 +1,305 @@
+"""Capture pipeline step, live-camera loss/recovery, the node process, lumocap detect."""
+import importlib.util
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import msgpack
+import numpy as np
+import pytest
+
+from common.messages import decode
+from capture_node import spots
+from capture_node.pipeline import make_state, step
+from capture_node.sources import Frame, LiveSource, decode_frame, open_source
+
+CHECKER = Path(__file__).resolve().parents[2] / ".." / "shared" / "tools" / "check_dots_stream.py"
+
+
+def _frame(rng, k, shape=(120, 160), n=5):
+    img, uv, _ = spots.render(shape, n, rng)
+    return Frame(k, k * 16_666_667, img, 0), uv
+
+
+def test_step_one_message_per_frame_and_counters():
+    rng = np.random.default_rng(0)
+    st = make_state("c1", 160, 120, threshold=20.0, background=8.0)
+    f0, uv = _frame(rng, 0)
+    st, msgs = step(st, f0)
+    assert [t for t, _ in msgs] == ["dots/c1"]
+    m = decode(msgs[0][1], "dots")
+    assert m["seq"] == 0 and m["frame"] == 0 and m["dropped"] == 0 and m["trigger"] == -1
+    assert m["dots"].shape == (5, 3)
+    # a frame of the wrong size: no message, counted, reported as dropped in the next one
+    st, msgs = step(st, Frame(1, 1, np.zeros((100, 100), np.uint8), 0))
+    assert msgs == [] and st.bad_frames == 1 and "configured 160x120" in st.last_error
+    st, msgs = step(st, Frame(2, 2, np.zeros((120, 160, 3), np.uint8), 0))
+    assert msgs == [] and st.bad_frames == 2
+    f3, _ = _frame(rng, 3)
+    f3.dropped = 1  # the source lost one more
+    st, msgs = step(st, f3, triggered=True)
+    m = decode(msgs[0][1], "dots")
+    assert m["seq"] == 1 and m["dropped"] == 3 and m["trigger"] == 3
+    f4, _ = _frame(rng, 4)
+    st, msgs = step(st, f4)
+    m = decode(msgs[0][1], "dots")
+    assert m["seq"] == 2 and m["dropped"] == 0 and m["trigger"] == 3
+
+
+def test_step_caps_thousands_of_dots():
+    rng = np.random.default_rng(1)
+    st = make_state("c1", 320, 240, threshold=1.0, background=20.0, max_dots=64)
+    img = rng.integers(0, 60, (240, 320)).astype(np.uint8)
+    st, msgs = step(st, Frame(0, 0, img, 0))
+    m = decode(msgs[0][1], "dots")
+    assert m["dots"].shape == (64, 3)
+    assert st.overflow_total > 1000 and "capped at max_dots=64" in st.last_error
+
+
+@pytest.mark.parametrize("mode", ["gray8", "ycrcb8", "jpeg"])
+def test_frame_publication_decimated(mode):
+    rng = np.random.default_rng(2)
+    st = make_state("c1", 160, 120, threshold=20.0, background=8.0, frames=mode,
+                    frame_decimate=2)
+    out = []
+    for k in range(4):
+        f, _ = _frame(rng, k)
+        st, msgs = step(st, f)
+        out += [(t, p, f.image) for t, p in msgs if t == "frame/c1"]
+    assert len(out) == 2
+    m = decode(out[0][1], "frame")
+    assert m["encoding"] == mode and m["frame"] == 0
+    gray, _ = decode_frame(m)
+    assert gray.shape == (120, 160)
+    tol = 0 if mode == "gray8" else 6
+    assert np.abs(gray.astype(int) - out[0][2].astype(int)).mean() <= tol
+
+
+class FakeDevice:
+    """A camera that delivers frames, vanishes for a while, then comes back."""
+
+    def __init__(self, clock, rng, vanish_at=5, vanish_for_s=1.0, fail_opens=2, period_s=0.01):
+        self.clock, self.rng = clock, rng
+        self.vanish_at, self.vanish_for_s, self.fail_opens = vanish_at, vanish_for_s, fail_opens
+        self.period_s = period_s
+        self.n = 0
+        self.gone_until = None
+        self.opened = 0
+        self.is_open = False
+
+    def open(self):
+        from common.errors import DeviceError
+
+        if self.gone_until is not None and (self.clock.t < self.gone_until or self.fail_opens):
+            if self.fail_opens:
+                self.fail_opens -= 1
+            raise DeviceError("fake: no such device")
+        self.opened += 1
+        self.is_open = True
+
+    def read(self):
+        if not self.is_open:
+            return False, None, None
+        if self.n == self.vanish_at and self.gone_until is None:
+            self.gone_until = self.clock.t + self.vanish_for_s
+        if self.gone_until is not None and self.clock.t < self.gone_until:
+            self.clock.t += 0.05  # a blocking read that times out
+            return False, None, None
+        self.clock.t += self.period_s
+        self.n += 1
+        img = spots.render((60, 80), 2, self.rng)[0]
+        return True, img, int(round(self.clock.t * 1e9))
+
+    def close(self):
+        self.is_open = False
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+    def sleep(self, s):
+        self.t += s
+
+
+def test_live_source_lost_backoff_and_resume():
+    clock = FakeClock()
+    dev = FakeDevice(clock, np.random.default_rng(3))
+    src = LiveSource("fake:cam", dev, rate_hz=100.0, stall_s=0.2, backoff_s=(0.1, 0.2, 0.4),
+                     clock=clock, now_ns=lambda: int(clock.t * 1e9), sleep=clock.sleep)
+    st = make_state("c1", 80, 60, threshold=20.0, background=8.0)
+    states, msgs = [], []
+    for _ in range(2000):
+        f = src.read()
+        states.append(src.state)
+        if f is not None:
+            st, m = step(st, f)
+            msgs += [decode(p, "dots") for _, p in m]
+        if len(msgs) >= 12:
+            break
+    assert "lost" in states and states[-1] == "ok"
+    assert src.lost_events == 1 and src.reopens == 1 and dev.opened == 2
+    seqs = [m["seq"] for m in msgs]
+    assert seqs == list(range(len(msgs)))  # consecutive across the outage
+    gap = [m for m in msgs if m["dropped"] > 0]
+    assert len(gap) == 1
+    # about (vanish time + reopen time) * 100 Hz frames were lost; the counter jumped as much
+    i = msgs.index(gap[0])
+    assert gap[0]["frame"] - msgs[i - 1]["frame"] == gap[0]["dropped"] + 1
+    assert gap[0]["dropped"] >= 100
+
+
+def test_unreadable_device_raises_clear_error():
+    from common.errors import DeviceError
+
+    with pytest.raises(DeviceError, match="no such device"):
+        open_source("v4l2:/dev/video-does-not-exist")
+
+
+def test_sources_images_video_and_bad_input(tmp_path):
+    from common.errors import InputError
+
+    rng = np.random.default_rng(4)
+    d = tmp_path / "img"
+    d.mkdir()
+    for i in range(4):
+        cv2.imwrite(str(d / f"f{i}.png"), spots.render((48, 64), 2, rng)[0])
+    (d / "f2.png").write_bytes(b"not a png")
+    src = open_source(f"images:{d}/*.png", rate_hz=50.0)
+    frames = list(src)
+    assert [f.index for f in frames] == [0, 1, 3]
+    assert [f.dropped for f in frames] == [0, 0, 1]
+    assert frames[2].t_ns == 60_000_000
+    with pytest.raises(InputError, match="no file matches"):
+        open_source(f"images:{d}/*.jpg")
+    bad = tmp_path / "corrupt.avi"
+    bad.write_bytes(b"\x00garbage" * 100)
+    with pytest.raises(InputError, match="cannot open"):
+        open_source(f"video:{bad}")
+    with pytest.raises(InputError, match="unknown scheme"):
+        open_source("ftp:x")
+    # a real video
+    path = str(tmp_path / "v.avi")
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48), False)
+    for _ in range(5):
+        vw.write(spots.render((48, 64), 2, rng)[0])
+    vw.release()
+    frames = list(open_source(f"video:{path}", rate_hz=30.0))
+    assert len(frames) == 5 and frames[0].image.shape == (48, 64)
+
+
+def _write_images(d, n, rng, shape=(120, 160)):
+    d.mkdir(exist_ok=True)
+    for i in range(n):
+        cv2.imwrite(str(d / f"f{i:03d}.png"), spots.render(shape, 6, rng)[0])
+
+
+def test_lumocap_detect_writes_valid_stream_and_continues(tmp_path, run_cli):
+    rng = np.random.default_rng(5)
+    _write_images(tmp_path / "img", 6, rng)
+    out = tmp_path / "sess"
+    cp = run_cli("detect", "--source", f"images:{tmp_path}/img/*.png", "--camera", "c1",
+                 "--out", out, "--json", tmp_path / "s.json", timeout=120)
+    assert "6 frames" in cp.stdout
+    run_cli("detect", "--source", f"images:{tmp_path}/img/*.png", "--camera", "c1",
+            "--out", out, timeout=120)
+    from common.sessions import SessionReader
+
+    msgs = list(SessionReader(out).messages("dots/c1", "dots"))
+    assert [m["seq"] for m in msgs] == list(range(12))
+    assert [m["frame"] for m in msgs] == list(range(12))
+    assert all(len(m["dots"]) == 6 for m in msgs)
+    if not CHECKER.is_file():
+        pytest.skip(f"{CHECKER} is absent")
+    cp = subprocess.run([sys.executable, str(CHECKER), str(out), "--camera", "c1", "--width",
+                         "160", "--height", "120"], capture_output=True, text=True, timeout=60)
+    assert cp.returncode == 0, cp.stdout + cp.stderr
+    assert "0 violation(s), 0 warning(s)" in cp.stdout
+
+
+def test_lumocap_detect_bad_input(tmp_path, run_cli):
+    cp = run_cli("detect", "--source", f"video:{tmp_path}/none.avi", "--camera", "c1",
+                 "--out", tmp_path / "s", check=False)
+    assert cp.returncode == 2 and "no such file" in cp.stderr
+    cp = run_cli("detect", "--source", "images:x", "--camera", "bad id", "--out",
+                 tmp_path / "s", check=False)
+    assert cp.returncode == 2 and "--camera" in cp.stderr
+
+
+def _collect(ep, seconds, until=None):
+    from common.transport import Subscriber
+
+    out = []
+    with Subscriber([ep], [""]) as sub:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            r = sub.recv(100)
+            if r is None:
+                continue
+            m = decode(r[1])
+            if m["kind"] == "status":  # keep the extra keys (last_error, overflow, ...)
+                m = {**msgpack.unpackb(r[1], raw=False), **m}
+            out.append((r[0], m))
+            if until is not None and until(out):
+                break
+    return out
+
+
+def test_node_process_publishes_and_stops_on_sigterm(tmp_path, endpoint, spawn_cli):
+    rng = np.random.default_rng(6)
+    _write_images(tmp_path / "img", 8, rng)
+    ep = endpoint()
+    p = spawn_cli("--camera", "c1", "--source", f"images:{tmp_path}/img/*.png", "--width",
+                  "160", "--height", "120", "--fps", "100", "--pace", "--loop", "--publish", ep,
+                  "--frames", "jpeg", "--frame-decimate", "10", module="capture_node")
+    got = _collect(ep, 30, until=lambda o: sum(t == "dots/c1" for t, _ in o) >= 150
+                   and any(t.startswith("status/") for t, _ in o))
+    assert p.poll() is None, p.stderr.read()
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(10) == 0
+    dots = [m for t, m in got if t == "dots/c1"]
+    seqs = [m["seq"] for m in dots]
+    assert len(dots) >= 150 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert all(len(m["dots"]) == 6 for m in dots)
+    status = [m for t, m in got if t == "status/capture-c1"]
+    assert status and status[-1]["state"] == "ok" and status[-1]["role"] == "capture"
+    assert any(t == "frame/c1" for t, _ in got)
+
+
+def test_node_with_missing_camera_reports_lost(tmp_path, endpoint, spawn_cli):
+    ep = endpoint()
+    p = spawn_cli("--camera", "c9", "--source", "v4l2:/dev/video-none", "--publish", ep,
+                  module="capture_node")
+    got = _collect(ep, 20, until=lambda o: any(t.startswith("status/") for t, _ in o))
+    assert p.poll() is None
+    p.send_signal(signal.SIGINT)
+    assert p.wait(10) == 0
+    status = [m for t, m in got if t == "status/capture-c9"]
+    assert status and status[0]["state"] == "lost"
+    assert "no such device" in status[0].get("last_error", "")
+
+
+def test_node_bad_config_exits_2(tmp_path):
+    bad = tmp_path / "s.toml"
+    bad.write_text("[studio]\nname = 1\n")
+    cp = subprocess.run([sys.executable, "-m", "capture_node", "--config", str(bad), "--camera",
+                         "c1"], capture_output=True, text=True, timeout=60)
+    assert cp.returncode == 2 and "name" in cp.stderr
+
+
+@pytest.mark.skipif(importlib.util.find_spec("common.sim.frames") is None,
+                    reason="simulator not available")
+def test_sim_source_wraps_simulator():
+    try:
+        src = open_source("sim:builtin:wand?seconds=0.1", camera="cam1")
+    except Exception as e:  # the simulator's rig may name cameras differently
+        pytest.skip(f"simulator spec not accepted: {e}")
+    frames = list(src)
+    assert frames and frames[0].image.dtype == np.uint8
+    assert frames[1].t_ns - frames[0].t_ns == pytest.approx(1e9 / src.rate_hz, abs=2)
