@@ -101,7 +101,9 @@ def _wand(args) -> dict:
     save_calibration(out, args.out)
     fig = W.wand_figures(res.cameras, res.uv_px, args.rod_length)
     plots = [str(R.plot_wand_rod(R.plot_path(args.out, "wand_rod"), fig["rod_m"], fig["mid_m"],
-                                 args.rod_length, f"wand calibration ({res.world})")),
+                                 args.rod_length, f"wand calibration ({res.world}; axes: "
+                                 f"up = mean rod direction)",
+                                 R.wand_view_frame(fig["X_m"], res.cameras))),
              str(R.plot_coverage(R.plot_path(args.out, "wand_coverage"), res.cameras,
                                  [res.uv_px[c].reshape(-1, 2) for c in range(len(ids))],
                                  "wand bulbs seen per camera"))]

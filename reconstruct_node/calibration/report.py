@@ -106,18 +106,27 @@ def plot_path(out: Path, suffix: str) -> Path:
 
 
 def plot_wand_rod(path: Path, rod_m: np.ndarray, mid_m: np.ndarray, rod_length_m: float,
-                  title: str = "") -> Path:
-    """Rod-length error (mm) over the volume: two views of the wand midpoints, and a histogram."""
+                  title: str = "", frame: np.ndarray | None = None) -> Path:
+    """Rod-length error (mm) over the volume: two views of the wand midpoints, and a histogram.
+
+    ``frame`` (3, 3), rows = plot axes, e.g. from :func:`wand_view_frame` when
+    the calibration is still in a camera's frame.
+    """
     plt = _plt()
     ok = np.isfinite(rod_m) & np.isfinite(mid_m).all(1)
     err = (rod_m[ok] - rod_length_m) * 1e3
     mid = mid_m[ok]
+    labels = "xyz"
+    if frame is not None:  # (3, 3) rows = axes to plot along (e.g. horizontal, horizontal, up)
+        mid = (mid - mid.mean(0)) @ np.asarray(frame).T
+        labels = ("a", "b", "up")
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.5))
     lim = max(np.percentile(np.abs(err), 99), 1e-3) if err.size else 1.0
-    for a, (i, j), name in zip(ax[:2], [(0, 1), (0, 2)], ["x-y", "x-z"]):
+    for a, (i, j) in zip(ax[:2], [(0, 1), (0, 2)]):
+        name = f"{labels[i]}-{labels[j]}"
         sc = a.scatter(mid[:, i], mid[:, j], c=err, s=3, cmap="coolwarm", vmin=-lim, vmax=lim)
-        a.set_xlabel("xyz"[i] + " (m)")
-        a.set_ylabel("xyz"[j] + " (m)")
+        a.set_xlabel(labels[i] + " (m)")
+        a.set_ylabel(labels[j] + " (m)")
         a.set_aspect("equal", adjustable="datalim")
         a.set_title(f"rod-length error over the volume ({name})")
     fig.colorbar(sc, ax=ax[:2], label="rod length − given (mm)")
@@ -129,6 +138,26 @@ def plot_wand_rod(path: Path, rod_m: np.ndarray, mid_m: np.ndarray, rod_length_m
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def wand_view_frame(X_m: np.ndarray, cameras) -> np.ndarray:
+    """Axes (3, 3) for plotting wand data in a camera frame: up = the mean rod direction
+    (signed towards the cameras), a/b = the principal horizontal spread."""
+    X = np.asarray(X_m, float)
+    ok = np.isfinite(X).all(axis=(1, 2))
+    d = X[ok, 1] - X[ok, 0]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    w, V = np.linalg.eigh(d.T @ d)
+    up = V[:, -1]
+    mid = X[ok].mean(1)
+    if (np.mean([c.center_m for c in cameras], axis=0) - mid.mean(0)) @ up < 0:
+        up = -up
+    h = mid - mid.mean(0)
+    h = h - np.outer(h @ up, up)
+    w, V = np.linalg.eigh(h.T @ h)
+    a = V[:, -1]
+    b = np.cross(up, a)
+    return np.stack([a, b, up])
 
 
 def plot_coverage(path: Path, cameras, uv_per_cam: list[np.ndarray], title: str) -> Path:
