@@ -23,6 +23,8 @@ log = logging.getLogger("capture_node")
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5551"
 LOST_POLL_S = 0.05
+#: frames a (paced) camera buffers before it overwrites the oldest (V4L2 buffer count)
+BUFFERS = 4
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -108,23 +110,34 @@ class PacedSource:
             if not self.frames:
                 raise InputError(f"{src.spec}: no readable frame to loop over")
         self.k = 0
+        self.lost = 0
         self.t0 = None  # the clock starts at the first read (after the kernels are loaded)
 
     def read(self):
-        if self.frames is not None:
-            f0 = self.frames[self.k % len(self.frames)]
-            from .sources import Frame
+        from .sources import Frame
 
-            f = Frame(self.k, 0, f0.image, f0.dropped if self.k < len(self.frames) else 0,
+        if self.t0 is None:
+            self.t0 = time.time_ns()
+        # a camera keeps BUFFERS frames: a node further behind than that loses the oldest
+        behind = int((time.time_ns() - self.t0) * self.fps * 1e-9) - self.k
+        lost = max(0, behind - BUFFERS + 1)
+        if self.frames is not None:
+            self.k += lost
+            f0 = self.frames[self.k % len(self.frames)]
+            f = Frame(self.k, 0, f0.image, lost + (f0.dropped if self.k < len(self.frames) else 0),
                       f0.color)
         else:
+            for _ in range(lost):
+                if self.src.read() is None:
+                    break
+            self.k += lost
             f = self.src.read()
             if f is None:
                 self.state = "ended"
                 return None
-            f.index = self.k + 0
-        if self.t0 is None:
-            self.t0 = time.time_ns()
+            f.index = self.k
+            f.dropped += lost
+        self.lost += lost
         due = self.t0 + int(round(self.k * 1e9 / self.fps))
         wait = (due - time.time_ns()) * 1e-9
         if wait > 0:
