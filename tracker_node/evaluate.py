@@ -43,23 +43,26 @@ def _truth(session: Path):
 
 def run_sequence(session: Path, cfg: TrackerConfig | None = None):
     from common.calibration import load_calibration
+    from common.sessions import SessionReader
 
     cam = load_calibration(session / "ground_truth" / "calibration.toml").cameras[0]
     arm = load_arm(session / "arm.toml")
     bg = BackgroundModel.from_frames(list(itertools.islice(
         open_frames(f"replay:{session}", background=True), 60)))
-    tr = ArmTracker(arm, cam, bg, 30.0, cfg)
+    rate = SessionReader(session).rate_hz
+    tr = ArmTracker(arm, cam, bg, rate, cfg)
     results, spent = track(open_frames(f"replay:{session}"), tr)
-    return results, spent, cam
+    return results, spent, cam, rate
 
 
 def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img: Path | None,
-             cfg: TrackerConfig | None = None, tag: str = "") -> dict:
-    session = out / f"{traj}-{width}"
+             cfg: TrackerConfig | None = None, tag: str = "", rate_hz: float = 30.0,
+             loose: bool = False) -> dict:
+    session = out / f"{traj}-{width}-{rate_hz:g}{'-loose' if loose else ''}"
     if not (session / "ground_truth" / "arm.csv").exists():
         write_arm_session(session, seconds=seconds, trajectory=traj, width=width, height=height,
-                          rng=7)
-    results, spent, cam = run_sequence(session, cfg)
+                          rate_hz=rate_hz, loose=loose, rng=7)
+    results, spent, cam, rate = run_sequence(session, cfg)
     hand, occ = _truth(session)
     s = score(results, hand, cam)
     states = [r.state for r in results]
@@ -69,7 +72,7 @@ def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img:
            "hand_rms_m": s["hand_rms_m"], "depth_rms_m": s["depth_rms_m"],
            "hand_max_m": s["hand_max_m"], "ms_per_frame": spent / len(results) * 1e3}
     est = np.array([r.joints_m[3] for r in results])
-    t = np.arange(len(results)) / 30.0
+    t = np.arange(len(results)) / rate
     if traj == "reach":
         # revisits of the same target: hand-tip targets repeat; group the hold frames
         # (truth speed ~0) by the target they hold at
@@ -92,8 +95,8 @@ def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img:
         row["repeatability_m"] = float(max(sds)) if sds else float("nan")
         row["revisited_targets"] = len(sds)
     if traj == "occlusion" and occ.any():
-        t_end = t[np.flatnonzero(occ)[-1]] + 1 / 30.0
-        row["occlusion_s"] = float(occ.sum() / 30.0)
+        t_end = t[np.flatnonzero(occ)[-1]] + 1 / rate
+        row["occlusion_s"] = float(occ.sum() / rate)
         err = s["hand_err_m"]
         ok = [(st == "tracking" and e < 0.05) for st, e in zip(states, err)]
         rec = float("nan")
@@ -103,7 +106,7 @@ def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img:
                 break
         row["recovery_s"] = rec
     if img is not None:
-        plot(img / f"tracker_{traj}{tag}.png", results, hand, 30.0,
+        plot(img / f"tracker_{traj}{tag}.png", results, hand, rate,
              title=f"{traj}{tag} {width}x{height}: hand RMS {row['hand_rms_m'] * 100:.1f} cm, "
                    f"depth RMS {row['depth_rms_m'] * 100:.1f} cm")
     return row
@@ -126,13 +129,23 @@ def main(argv=None) -> int:
         secs = args.seconds if traj in ("rectangle", "reach", "wave") else min(args.seconds, 6.0)
         print(f"evaluate: {traj} ({secs} s, {w}x{h})", file=sys.stderr, flush=True)
         rows.append(evaluate(traj, secs, w, h, out, img))
+        if traj == "rectangle":
+            rows.append(evaluate(traj, secs, w, h, out, img, tag="-loose", loose=True))
         if traj == "wave":
+            # fast motion relative to the frame rate: the same wave seen at 15 Hz, with
+            # and without the velocity-adaptive multi-scale measurements (thesis §4.1)
+            rows.append(evaluate(traj, secs, w, h, out, img, tag="-15Hz", rate_hz=15.0))
             rows.append(evaluate(traj, secs, w, h, out, img, TrackerConfig(adaptive=True),
-                                 tag="-adaptive"))
+                                 tag="-15Hz-adaptive", rate_hz=15.0))
+            rows.append(evaluate(traj, secs, w, h, out, img, TrackerConfig(robust_c=0.0),
+                                 tag="-thesis-weights"))
         print(json.dumps(rows[-1]), flush=True)
-    from common.bench import format_table
-
-    print(format_table(rows))
+    keys = ["sequence", "size", "frames", "tracking_fraction", "lost_frames", "hand_rms_m",
+            "depth_rms_m", "hand_max_m", "ms_per_frame", "repeatability_m", "recovery_s"]
+    print("  ".join(keys))
+    for r in rows:
+        print("  ".join(f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "-"))
+                        for k in keys))
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows}, indent=2))
     return 0
