@@ -686,22 +686,29 @@ class Grouper:
             DA = np.stack([dirs[ca][where[s][1]] for s in A])
             DB = np.stack([dirs[cb][where[s][1]] for s in B])
             e = two_ray_error(self.centers[ca], DA[:, None], self.centers[cb], DB[None])
-            for i, j in zip(*np.nonzero(e < r.ambiguity_m)):
+            ij = np.argwhere(e < r.ambiguity_m)
+            if not len(ij):
+                continue
+            n = len(ij) * len(Cc)
+            xy_ = np.full((self.C, n, 2), np.nan)
+            dv = np.full((self.C, n, 3), np.nan)
+            tri = []
+            for q, (i, j) in enumerate(ij):
                 for k, sc in enumerate(Cc):
-                    xy_ = np.full((self.C, 1, 2), np.nan)
-                    dv = np.full((self.C, 1, 3), np.nan)
+                    m = q * len(Cc) + k
                     for c, s_ in ((ca, A[i]), (cb, B[j]), (cc, sc)):
-                        xy_[c, 0] = self._xy_of(s_, where)
-                        dv[c, 0] = dirs[c][where[s_][1]]
-                    X = triangulate_nview(self.Rt, xy_)[0]
-                    dm = np.nanmax(point_ray_distance(self.centers, dv[:, 0], X))
-                    depth = (self.Rt[:, 2, :3] @ X + self.Rt[:, 2, 3])[[ca, cb, cc]]
-                    if not (depth > 0).all():
-                        continue
-                    if dm < r.attach_m:
-                        found.append((dm, (A[i], B[j], sc)))
-                    if dm < r.ambiguity_m:
-                        loose.append((A[i], B[j], sc))
+                        xy_[c, m] = self._xy_of(s_, where)
+                        dv[c, m] = dirs[c][where[s_][1]]
+                    tri.append((A[i], B[j], sc))
+            X = triangulate_nview(self.Rt, xy_)
+            dm = np.nanmax(point_ray_distance(self.centers[:, None, :], dv, X[None]), axis=0)
+            depth = np.einsum("cj,nj->cn", self.Rt[[ca, cb, cc], 2, :3], X) \
+                + self.Rt[[ca, cb, cc], 2, 3][:, None]
+            front = (depth > 0).all(axis=0)
+            for m in np.flatnonzero(front & (dm < r.ambiguity_m)):
+                loose.append(tri[m])
+                if dm[m] < r.attach_m:
+                    found.append((float(dm[m]), tri[m]))
         if not found:
             return False
         uses: dict[int, int] = {}

@@ -80,6 +80,7 @@ class LabelRules:
     swap_frames: int = 5
     init_max_cost: float = 6.0  # mean squared z-score of the anatomical fit
     template_sigma_m: float = 0.06
+    init_every: int = 15  # live: frames between two initial-labelling attempts
 
 
 def _d(a, b):
@@ -265,6 +266,7 @@ class Labeller:
         self.state = state or LabelState()
         self.start_pose = start_pose
         self._swap_run = np.zeros(len(LR_PAIRS), int)
+        self._last_try = None
 
     def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray) -> bool:
         lab, cost = anatomy_labels(xyz, self.start_pose)
@@ -305,7 +307,13 @@ class Labeller:
         tids = np.asarray(tids)
         P = len(tids)
         if not st.initialized:
-            if P < M or not self.try_init(t, tids, xyz):
+            # the anatomical search costs tens of ms: try it on at most one frame in init_every
+            due = self._last_try is None or t - self._last_try >= r.init_every \
+                or t < self._last_try
+            if P < M or P > M + 2 or not due:
+                return np.full(P, -1)
+            self._last_try = t
+            if not self.try_init(t, tids, xyz):
                 return np.full(P, -1)
         lab = np.array([st.label_of.get(int(u), -1) for u in tids], dtype=np.int64)
         mu, sd = st.mean_std(r.std_floor_m)
