@@ -441,17 +441,23 @@ def render_frame(scene: Scene, theta, t_s: float, *, other_arm=None, board: bool
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb)
 
 
-def other_arm_joints(arm: ArmModel, t_s: float, t0: float = 1.2, dur: float = 1.6) -> np.ndarray | None:
-    """Left arm joints (4, 3) sweeping across in front of the right arm, or None."""
+def other_arm_joints(arm: ArmModel, t_s: float, theta_right=None, t0: float = 1.2,
+                     dur: float = 1.6) -> np.ndarray | None:
+    """Left arm joints (4, 3) sweeping across in front of the right forearm, or None.
+
+    The left hand passes 10 cm in front of (towards the camera) and just above the
+    middle of the right forearm at ``theta_right`` (default the rest pose).
+    """
     if not t0 <= t_s <= t0 + dur:
         return None
     s = min_jerk((t_s - t0) / dur)
+    J = forward_kinematics(arm, arm.theta0_rad if theta_right is None else theta_right)[0]
+    mid = 0.5 * (J[1] + J[2])
     S = arm.shoulder_m + [0.0, 0.36, 0.0]
-    E = S + [0.10, -0.05, -0.27]
-    rest = joints_rest(arm)
-    # the left hand travels from far left to far right, above the right forearm
-    H = np.array([rest[0] + 0.12, 0.35 - 0.75 * s, rest[2] + 0.18]) + [0, arm.shoulder_m[1], 0]
-    W = E + 0.6 * (H - E)
+    y = (S[1] - 0.05) + s * (mid[1] - 0.30 - (S[1] - 0.05))
+    H = np.array([mid[0] + 0.10, y, mid[2] + 0.03])
+    E = S + [0.12, -0.05, -0.25]
+    W = E + 0.62 * (H - E)
     return np.array([S, E, W, H])
 
 
@@ -533,7 +539,7 @@ def write_arm_session(out_dir, *, seconds: float = 10.0, trajectory: str = "rect
         rows = []
         start_ns = t0_ns + BACKGROUND_FRAMES * dt_ns
         for i in range(n):
-            other = other_arm_joints(arm, t[i]) if trajectory == "cross" else None
+            other = other_arm_joints(arm, t[i], th[i]) if trajectory == "cross" else None
             board = trajectory == "occlusion" and 1.6 <= t[i] < 2.0
             img = render_frame(scene, th[i], t[i], other_arm=other, board=board, rng=rng)
             tn = start_ns + i * dt_ns

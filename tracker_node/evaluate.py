@@ -112,6 +112,32 @@ def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img:
     return row
 
 
+def figure_frames(session: Path, path: Path, frames=(0, 60, 120, 170)) -> None:
+    """Frames of a session with the tracked contour (red) and the silhouette (thesis Fig. 3.3)."""
+    import cv2
+
+    from .arm import arm_contour
+
+    results, _, cam, rate = run_sequence(session)
+    arm = load_arm(session / "arm.toml")
+    tiles = []
+    for i, img in enumerate(open_frames(f"replay:{session}")):
+        if i not in frames or i >= len(results):
+            continue
+        bgr = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_YCrCb2BGR)
+        c = arm_contour(arm, cam, results[i].theta_rad)
+        for b in range(5):
+            p0, p1 = c.ends_px[b]
+            cv2.line(bgr, (int(p0[0]), int(p0[1])), (int(p1[0]), int(p1[1])), (0, 0, 255), 2)
+        for q in c.joints_px:
+            cv2.drawMarker(bgr, (int(q[0]), int(q[1])), (0, 255, 255), cv2.MARKER_CROSS, 10, 2)
+        cv2.putText(bgr, f"frame {i} {results[i].state}", (10, 25), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.7, (255, 255, 255), 2)
+        tiles.append(bgr[: int(cam.height * 0.9), int(cam.width * 0.15): int(cam.width * 0.75)])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.hstack(tiles))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m tracker_node.evaluate")
     p.add_argument("--seconds", type=float, default=12.0)
@@ -140,6 +166,8 @@ def main(argv=None) -> int:
             rows.append(evaluate(traj, secs, w, h, out, img, TrackerConfig(robust_c=0.0),
                                  tag="-thesis-weights"))
         print(json.dumps(rows[-1]), flush=True)
+    if img is not None and "cross" in args.sequences:
+        figure_frames(out / f"cross-{w}-30", img / "tracker_frames.png", (0, 45, 60, 75))
     keys = ["sequence", "size", "frames", "tracking_fraction", "lost_frames", "hand_rms_m",
             "depth_rms_m", "hand_max_m", "ms_per_frame", "repeatability_m", "recovery_s"]
     print("  ".join(keys))

@@ -30,7 +30,7 @@ def _run(scene, traj, seconds):
     tr = ArmTracker(arm, cam, bg, 30.0)
     out = []
     for i in range(len(t)):
-        other = armsim.other_arm_joints(arm, t[i]) if traj == "cross" else None
+        other = armsim.other_arm_joints(arm, t[i], th[i]) if traj == "cross" else None
         board = traj == "occlusion" and 1.6 <= t[i] < 2.0
         r = tr.step(armsim.render_frame(sc, th[i], t[i], other_arm=other, board=board, rng=rng))
         err = np.linalg.norm(r.joints_m[3] - forward_kinematics(arm, th[i])[0][3])
