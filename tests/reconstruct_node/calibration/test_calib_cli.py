@@ -81,3 +81,17 @@ def test_simulated_studio_end_to_end(run_cli, tmp_path):
     est = load_calibration(tmp_path / "floor.toml")
     dc, da = S.pose_errors([est.camera(c.id) for c in truth.cameras], truth.cameras)
     assert dc.max() < 2e-3 and da.max() < 0.03, (dc, da)
+
+
+@pytest.mark.slow
+def test_wand_cli_4_cameras_3600_frames_within_60_s(run_cli, tmp_path):
+    """The issue's time budget: ``calibrate wand`` on 4 cameras x 3600 frames in <= 60 s."""
+    rig = S.default_rig()
+    uv = S.shuffle_ends(S.observe(rig, S.wand_motion(3600), 0.1))
+    S.write_dots_session(tmp_path / "wand", rig, S.dots_lists(uv))
+    save_calibration(Calibration(S.intrinsics_only(rig), "floor"), tmp_path / "intr.toml")
+    run_cli("calibrate", "wand", "--session", tmp_path / "wand", "--rod-length", "1.5",
+            "--calibration", tmp_path / "intr.toml", "--out", tmp_path / "wand.toml",
+            "--json", tmp_path / "s.json", timeout=60)
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["quality"]["frames_adjusted"] >= 3000 and s["quality"]["seconds"] < 60
