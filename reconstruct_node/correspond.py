@@ -451,12 +451,15 @@ class Grouper:
             dd = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
             np.fill_diagonal(dd, np.inf)
             changed = False
-            for i, j in zip(*np.nonzero(np.triu(dd < 2 * r.match_error_m))):
-                ti, tj = est[i], est[j]
-                if ti == tj or ti not in g or tj not in g or set(g[ti]) & set(g[tj]):
+            iu, ju = np.nonzero(np.triu(dd < 2 * r.match_error_m))
+            order = np.argsort(dd[iu, ju])
+            for i, j in zip(iu[order], ju[order]):  # closest first; copies merge one by one
+                ti = self.thread_of[next(iter(g[est[i]].values()))] if est[i] in g else None
+                tj = self.thread_of[next(iter(g[est[j]].values()))] if est[j] in g else None
+                if ti is None or tj is None:
+                    # est[i] was merged away: find its current thread through a member
                     continue
-                others = np.concatenate([np.delete(dd[i], [i, j]), np.delete(dd[j], [i, j])])
-                if others.size and others.min() < r.ambiguity_m:
+                if ti == tj or ti not in g or tj not in g or set(g[ti]) & set(g[tj]):
                     continue
                 xy_ = np.full((self.C, 1, 2), np.nan)
                 dv = np.full((self.C, 1, 3), np.nan)
@@ -471,6 +474,9 @@ class Grouper:
                 keep = self._merge(ti, tj, merged)
                 gone = tj if keep == ti else ti
                 g[keep] = {**g.pop(gone), **g[keep]}
+                for q in (i, j):
+                    est[q] = keep
+                self.counters["duplicates_merged"] = self.counters.get("duplicates_merged", 0) + 1
                 changed = True
             if changed:
                 est = [tid for tid, d in g.items() if len(d) >= 2]

@@ -33,9 +33,8 @@ def true_correspondences(cameras, frames_uv, truth_xyz_m: np.ndarray, assoc_px: 
             d = np.nan_to_num(d, nan=np.inf)
             j = d.argmin(axis=1)
             dm = d[np.arange(Mk), j]
-            near = (d < assoc_px).sum(axis=1)
             claims = np.bincount(j[dm < assoc_px], minlength=len(uv))
-            ok = (dm < assoc_px) & (near == 1) & (claims[j] == 1)
+            ok = (dm < assoc_px) & (claims[j] == 1)
             out[t, c, ok] = uv[j[ok]]
     return out
 
