@@ -4,8 +4,11 @@ The *noise floor* is the error of the best one can do with the same dots:
 optimal triangulation (eq. B.28 followed by reprojection-error refinement)
 with the true calibration and the true correspondences.  True
 correspondences are recovered by projecting the true markers with the true
-calibration and giving each a dot only when exactly one dot lies within
-``assoc_px`` of its projection and that dot is nearest to no other marker.
+calibration and giving each the nearest dot within ``assoc_px`` of its
+projection, unless that dot is also the nearest dot of another marker (a
+merged blob).  The floor triangulation is not robust: a dot displaced by a
+partly overlapping blob is used, which the reconstruction's outlier test may
+leave out — so the reconstruction can come out below the floor.
 
 Letters: T frames, C cameras, M markers.
 """
