@@ -46,8 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-dots", type=int)
     p.add_argument("--frames", choices=("off", "gray8", "ycrcb8", "jpeg"))
     p.add_argument("--frame-decimate", type=int)
-    p.add_argument("--pace", action="store_true",
-                   help="deliver offline frames (video:, images:, replay:) at --fps like a camera")
+    p.add_argument("--pace", action="store_true", default=True,
+                   help="deliver offline frames (video:, images:, replay:) at --fps like a camera "
+                   "(the default)")
+    p.add_argument("--no-pace", dest="pace", action="store_false",
+                   help="process offline frames as fast as possible")
     p.add_argument("--loop", action="store_true", help="with --pace: start again at the end")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after S seconds (0: never)")
     p.add_argument("--no-trigger", action="store_true", help="ignore the [trigger] section")
@@ -87,8 +90,10 @@ class Settings:
 class PacedSource:
     """An offline source delivered at ``fps`` like a camera (optionally looping).
 
-    Looping sources are preloaded (at most ``max_frames``) so that reading costs nothing.
-    ``t_ns`` is CLOCK_REALTIME at the frame's due time; the counter goes on across loops.
+    Looping sources are preloaded (at most ``max_frames``) so that reading costs nothing and
+    their counter goes on across loops; a single pass keeps the source's frame counter.
+    ``t_ns`` is CLOCK_REALTIME at the frame's due time.  Like a camera with ``BUFFERS`` buffers,
+    a reader further behind than that loses the oldest frames (counted in ``dropped``).
     """
 
     live = True
@@ -135,8 +140,7 @@ class PacedSource:
             if f is None:
                 self.state = "ended"
                 return None
-            f.index = self.k
-            f.dropped += lost
+            f.dropped += lost  # the source's own frame counter is kept (replay: ground truth)
         self.lost += lost
         due = self.t0 + int(round(self.k * 1e9 / self.fps))
         wait = (due - time.time_ns()) * 1e-9

@@ -5,8 +5,8 @@ floor) is compared with a *raw* threshold ``raw_thr = floor(min(background) + th
 row that exceeds it, the 8-pixel groups holding a hot pixel are found with a SWAR test on uint64
 words.  A blurred value ``B = ([1 2 1]^T [1 2 1] / 16) * I`` above ``bg + threshold`` needs a raw
 pixel of its 3x3 block above that level, so only the columns of hot groups (dilated by one pixel)
-in the row and its two neighbours can hold a dot: their blurred values are computed into a rolling
-3-row buffer and tested, the rest of the frame is read once and never blurred.
+in the row and its two neighbours can hold a dot: their blurred values are computed (branch-free,
+vectorised) into a 3-row span buffer and tested, the rest of the frame is read once and never blurred.
 
 Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
 deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
@@ -29,7 +29,7 @@ from numba import njit
 
 EST_PARABOLOID, EST_LOGPARABOLA, EST_GAUSS2D, EST_PRECISE, EST_GAUSS = 0, 1, 2, 3, 4
 MARGINAL_RADIUS = 3
-MARGINAL_ITERS = 2
+MARGINAL_ITERS = 1
 LOG_FLOOR = 0.05  # DN; background-subtracted values below it are clamped before the logarithm
 PRECISE_RADIUS = 3
 PRECISE_ITERS = 6
@@ -331,7 +331,7 @@ def _fit_profile(p, x0, n, u0, var0, gain, a, b, ev, gv, tv):
 
 
 @njit(cache=True)
-def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, H, W):
+def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
     """Position from Gauss-Newton fits to the row and column sums of the raw 7x7 block.
 
     The marginal sums of a separable spot are 1-D pixel-integrated Gaussians and carry almost
@@ -344,8 +344,11 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, H, W):
     x1 = min(xc + R, W - 1)
     nx = x1 - x0 + 1
     ny = y1 - y0 + 1
-    px = np.zeros(2 * R + 1)
-    py = np.zeros(2 * R + 1)
+    # scratch rows (no allocation per dot): profiles, then erf / Gaussian / offset at the edges
+    px = scr[0]
+    py = scr[1]
+    px[:] = 0.0
+    py[:] = 0.0
     bsum = 0.0
     for j in range(ny):
         for i in range(nx):
@@ -354,18 +357,17 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, H, W):
             py[j] += val
             bsum += _bg_at(bg, y0 + j, x0 + i)
     bmean = bsum / (nx * ny)
-    a = np.empty((3, 3))
-    b = np.empty(3)
-    ev = np.empty(2 * R + 2)
-    gv = np.empty(2 * R + 2)
-    tv = np.empty(2 * R + 2)
+    b = scr[2]
+    ev = scr[3]
+    gv = scr[4]
+    tv = scr[5]
     u = _fit_profile(px, x0, nx, u0, ny * (read_var + bmean / gain), gain, a, b, ev, gv, tv)
     v = _fit_profile(py, y0, ny, v0, nx * (read_var + bmean / gain), gain, a, b, ev, gv, tv)
     return u, v
 
 
 @njit(cache=True)
-def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, H, W):
+def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, a, scr, H, W):
     for j in range(3):
         for i in range(3):
             f[j, i] = _blur_at(img, yc + j - 1, xc + i - 1, H, W) / 16.0 - bgc
@@ -388,7 +390,7 @@ def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, H, W):
         peak = _blur_at(img, yc, xc, H, W) / 16.0 - bgc
         u, v = _precise_fit(img, bg, yc, xc, u, v, peak, read_var, gain, H, W)
     elif estimator == EST_GAUSS:
-        u, v = _marginal_fit(img, bg, yc, xc, u, v, read_var, gain, H, W)
+        u, v = _marginal_fit(img, bg, yc, xc, u, v, read_var, gain, a, scr, H, W)
     return u, v
 
 
@@ -443,16 +445,10 @@ def _plateau(img, y0, x0, v16, stack, visit, vid, H, W):
 
 
 @njit(cache=True)
-def _B_row(img, brow, bst, sl, r, xa, xb, H, W):
-    """Blurred row r, columns [xa, xb], into slot ``sl`` of the rolling 3-row buffer.
-
-    ``bst[sl, x] == r`` marks computed values (slots are computed by the caller: an integer
-    modulo per pixel would cost more than the blur).
-    """
+def _B_span(img, brow, sl, r, xa, xb, H, W):
+    """Blurred row r, columns [xa, xb], into row ``sl`` of ``brow`` (branch-free: vectorises)."""
     for x in range(xa, xb + 1):
-        if bst[sl, x] != r:
-            brow[sl, x] = _blur_at(img, r, x, H, W)
-            bst[sl, x] = r
+        brow[sl, x] = _blur_at(img, r, x, H, W)
 
 
 @njit(cache=True)
@@ -523,7 +519,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     bg : (H, W) or (1, 1) float64 background in DN
     mask : (H, W) uint8, 0 = ignore; used when ``use_mask``
     params : float64 [thr, raw_thr, estimator, max_width, max_elong, read_var, gain, max_dots,
-        vid]; ``vid`` the last plateau flood id used (``visit`` stamps above it are this call's)
+        vid, min_bg]; ``min_bg`` the lowest background level; ``vid`` the last plateau flood id used (``visit`` stamps above it are this call's)
     visit : (H, W) int32 plateau flood stamps, owned by the caller, never cleared
     out : (K, 4) float64 rows u, v, peak, key (storage; more maxima are counted, not stored)
 
@@ -541,6 +537,8 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     read_var = params[5]
     gain = params[6]
     vid0 = int(params[8])
+    # 16 * (lowest background + threshold), floored: an exact integer pre-test of B16
+    thr16min = int(math.floor(16.0 * (params[9] + thr)))
     vid = vid0
     K = out.shape[0]
     KW = np.uint64(((127 - rt) if 0 <= rt < 127 else 0) * 0x0101010101010101)
@@ -550,9 +548,10 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     nruns = np.zeros(3, np.int32)
     spans = np.empty((3 * maxruns, 2), np.int32)
     brow = np.empty((3, W), np.int32)
-    bst = np.full((3, W), -1, np.int32)
     stack = np.empty((MAX_PLATEAU, 2), np.int32)
     f = np.empty((3, 3))
+    a3 = np.empty((3, 3))
+    scr = np.empty((6, 2 * MARGINAL_RADIUS + 2))
     n_found = 0
     n_rej = 0
     for r in range(H + 1):
@@ -611,23 +610,26 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
             xb = min(spans[k, 1], W - 2)
             if xa > xb:
                 continue
-            _B_row(img, brow, bst, s1, y, xa - 1, xb + 1, H, W)
-            done_rows = False
+            _B_span(img, brow, 1, y, xa - 1, xb + 1, H, W)
+            # cheap span test: nothing above the lowest threshold -> no dot in this span
+            m = brow[1, xa]
             for x in range(xa, xb + 1):
-                v16 = brow[s1, x]
-                if not v16 / 16.0 - _bg_at(bg, y, x) > thr:
+                m = max(m, brow[1, x])
+            if m <= thr16min:
+                continue
+            _B_span(img, brow, 0, y - 1, xa - 1, xb + 1, H, W)
+            _B_span(img, brow, 2, y + 1, xa - 1, xb + 1, H, W)
+            for x in range(xa, xb + 1):
+                v16 = brow[1, x]
+                if v16 <= thr16min or not v16 / 16.0 - _bg_at(bg, y, x) > thr:
                     continue
-                if not (v16 >= brow[s1, x - 1] and v16 >= brow[s1, x + 1]):
+                if not (v16 >= brow[1, x - 1] and v16 >= brow[1, x + 1]):
                     continue
-                if not done_rows:
-                    _B_row(img, brow, bst, s0, y - 1, xa - 1, xb + 1, H, W)
-                    _B_row(img, brow, bst, s2, y + 1, xa - 1, xb + 1, H, W)
-                    done_rows = True
                 greater = False
-                tie = v16 == brow[s1, x - 1] or v16 == brow[s1, x + 1]
+                tie = v16 == brow[1, x - 1] or v16 == brow[1, x + 1]
                 for dx in range(-1, 2):
-                    a = brow[s0, x + dx]
-                    b = brow[s2, x + dx]
+                    a = brow[0, x + dx]
+                    b = brow[2, x + dx]
                     if a > v16 or b > v16:
                         greater = True
                         break
@@ -659,7 +661,8 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                     n_rej += 1
                     continue
                 if n <= PLATEAU_REFINE_MAX:
-                    u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, f, H, W)
+                    u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, f, a3, scr,
+                                   H, W)
                 else:
                     u, v = mx, my
                 if n_found < K:

@@ -197,7 +197,7 @@ class Detector:
         shape = (self.height, self.width)
         self._visit = np.zeros(shape, np.int32)
         self._out = np.zeros((max(_STORE_FACTOR * self.max_dots, 1024), 4), np.float64)
-        self._params = np.zeros(9, np.float64)
+        self._params = np.zeros(10, np.float64)
         self._params[2:8] = (ESTIMATORS[estimator], self.max_width_px, self.max_elongation,
                              self.read_var, self.gain, self.max_dots)
         self._frames = 0
@@ -240,6 +240,7 @@ class Detector:
             p[8] = 0
         p[0] = self.threshold_level
         p[1] = math.floor(self.background_level + self.threshold_level)
+        p[9] = self.background_level
         if frame.dtype == np.uint8 and self.width % 8 == 0:
             words, use_words = frame.view(np.uint64), True
         else:
