@@ -101,6 +101,8 @@ def essential_8point(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     h1 = np.c_[x1, np.ones(len(x1))] @ T1.T
     h2 = np.c_[x2, np.ones(len(x2))] @ T2.T
     A = (h2[:, :, None] * h1[:, None, :]).reshape(len(x1), 9)
+    if len(A) < 9:  # the null vector of an 8 x 9 system is the 9th right singular vector
+        A = np.vstack([A, np.zeros((9 - len(A), 9))])
     _, _, vt = np.linalg.svd(A, full_matrices=False)
     F = vt[-1].reshape(3, 3)
     E = T2.T @ F @ T1
@@ -243,6 +245,50 @@ def relative_pose(x1: np.ndarray, x2: np.ndarray, scale: float = 1e-3,
     R, t = refine_pose_5dof(R, t, x1[inl], x2[inl], scale)
     inl = np.abs(sampson_distance(skew(t) @ R, x1, x2)) < thr
     return R, t, inl
+
+
+def relative_pose_unordered(a: np.ndarray, b: np.ndarray, scale: float = 1e-3,
+                            rng: np.random.Generator | None = None, iterations: int = 150):
+    """Relative pose from wand frames whose end order may differ between the two cameras.
+
+    ``a``, ``b`` (F, 2, 2): the two ends per frame in each camera, normalized
+    coordinates, order unknown.  RANSAC over 4 frames x the 8 relative end
+    orders of three of them (exact 8-point fits), scoring every frame by its
+    better order; then the frames reordered and :func:`relative_pose`.
+
+    Returns
+    -------
+    R, t, inliers (2F,), b reordered (F, 2, 2)
+    """
+    import itertools
+
+    rng = np.random.default_rng(0) if rng is None else rng
+    F = len(a)
+    thr2 = 2 * (4.0 * scale) ** 2
+    best = None
+    combos = list(itertools.product([False, True], repeat=3))
+    for _ in range(iterations):
+        idx = rng.choice(F, 4, replace=False)
+        for combo in combos:
+            bb = b[idx].copy()
+            for k, sw in enumerate(combo):
+                if sw:
+                    bb[k + 1] = bb[k + 1, ::-1]
+            try:
+                E = essential_8point(a[idx].reshape(-1, 2), bb.reshape(-1, 2))
+            except np.linalg.LinAlgError:
+                continue
+            keep = sampson_distance(E, a[:, 0], b[:, 0]) ** 2 + sampson_distance(E, a[:, 1], b[:, 1]) ** 2
+            swap = sampson_distance(E, a[:, 0], b[:, 1]) ** 2 + sampson_distance(E, a[:, 1], b[:, 0]) ** 2
+            n = int(np.sum(np.minimum(keep, swap) < thr2))
+            if best is None or n > best[0]:
+                best = (n, swap < keep)
+        if best is not None and best[0] > 0.9 * F:
+            break
+    b2 = b.copy()
+    b2[best[1]] = b2[best[1]][:, ::-1]
+    R, t, inl = relative_pose(a.reshape(-1, 2), b2.reshape(-1, 2), scale, rng)
+    return R, t, inl, b2
 
 
 # ---------------------------------------------------------------------------
@@ -810,6 +856,13 @@ def initial_poses(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float,
                 planar.append((ids[i], ids[j]))
                 continue
             R, t, inl = relative_pose(x1, x2, scale, rng)
+            if inl.mean() < 0.8:
+                # "higher end first" disagrees between these cameras (a camera mounted rolled):
+                # solve the per-frame end order together with the geometry
+                R2, t2, inl2, x2b = relative_pose_unordered(x1.reshape(-1, 2, 2),
+                                                            x2.reshape(-1, 2, 2), scale, rng)
+                if inl2.mean() > inl.mean():
+                    R, t, inl, x2 = R2, t2, inl2, x2b.reshape(-1, 2)
             # scale by the rod: each frame's two ends triangulated in this pair
             X1, z1, z2 = triangulate_pair(R, t, x1, x2)
             X1 = X1.reshape(-1, 2, 3)

@@ -221,3 +221,31 @@ def test_bad_arguments():
         W.calibrate_wand(rig, np.zeros((4, 10, 3, 2)), 1.5)
     with pytest.raises(ValueError, match="rod_length_m"):
         W.calibrate_wand(rig, np.zeros((4, 10, 2, 2)), -1.0)
+
+
+def test_cameras_mounted_rolled_180_and_90_degrees():
+    """'Higher end first' is wrong for rolled cameras: the end order is solved with the geometry."""
+    from common.camera import rodrigues, rotation_to_rvec
+
+    rig = S.default_rig()
+    for k, ang in [(2, np.pi), (3, np.pi / 2)]:
+        Rr = rodrigues(np.array([0, 0, ang]))
+        rig[k] = rig[k].with_extrinsics(rotation_to_rvec(Rr @ rig[k].R), Rr @ rig[k].tvec)
+    ends = S.wand_motion(1000, rng=np.random.default_rng(4))
+    res, floor, dc, da = _run(rig, ends)
+    assert res.quality["rod_std_m"] <= 1.1 * floor["rod_std_m"]
+    assert dc.max() < 2e-3 and da.max() < 0.02
+
+
+def test_minimal_8point_sample_is_exact():
+    """8 correspondences: the null vector is the 9th singular vector (regression)."""
+    from common.camera import rodrigues
+
+    rng = np.random.default_rng(1)
+    X = rng.uniform([-1, -1, 4], [1, 1, 7], (8, 3))
+    R = rodrigues(np.array([0.05, 0.3, -0.1]))
+    t = np.array([1.0, 0.2, -0.1])
+    X2 = X @ R.T + t
+    E = W.essential_8point(X[:, :2] / X[:, 2:], X2[:, :2] / X2[:, 2:])
+    Et = W.skew(t / np.linalg.norm(t)) @ R
+    assert min(np.abs(E - Et).max(), np.abs(E + Et).max()) < 1e-8
