@@ -189,8 +189,9 @@ def _plan_root(T: int, dt: float, rng: np.random.Generator, mode: str):
                 break
         to_goal = math.atan2(goal[1] - p[1], goal[0] - p[0])
         dh = (to_goal - h + math.pi) % (2 * math.pi) - math.pi
-        if abs(dh) > math.radians(50):
-            turn = dh - math.copysign(math.radians(rng.uniform(10, 30)), dh)
+        straight = rng.random() < 0.4  # a straight leg: face the goal first, then walk the chord
+        if abs(dh) > math.radians(5 if straight else 50):
+            turn = dh if straight else dh - math.copysign(math.radians(rng.uniform(10, 30)), dh)
             dur = max(0.8, abs(turn) / math.radians(90.0))
             n = min(int(dur / dt), T - t)
             s = _smooth(np.arange(1, n + 1) / max(n, 1))
@@ -205,7 +206,7 @@ def _plan_root(T: int, dt: float, rng: np.random.Generator, mode: str):
         v_cruise = rng.uniform(0.8, 1.4)
         L_nominal = rng.uniform(0.52, 0.72) * (0.75 + 0.25 * v_cruise / 1.1)
         chord = np.linalg.norm(goal - p)
-        end_dir = to_goal + rng.uniform(-0.9, 0.9)
+        end_dir = to_goal + (0.0 if straight else rng.uniform(-0.9, 0.9))
         m0 = chord * np.array([math.cos(h), math.sin(h)])
         m1 = chord * np.array([math.cos(end_dir), math.sin(end_dir)])
         us = np.linspace(0.0, 1.0, 400)
@@ -321,7 +322,7 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
             if knext < n_steps + 2 and t_land[knext] < t_axis[-1] + 5:
                 t_end = t_land[knext]
                 t_other = t_land[knext - 1] if knext - 1 >= 0 else t_end - 0.5
-                dur = min(0.8 * (t_end - t_other), 0.42) if t_end > t_other else 0.35
+                dur = min(0.8 * (t_end - t_other), 0.6) if t_end > t_other else 0.35
                 swing_start, swing_end = t_end - dur, t_end
             base_a = prints[kc] + up * ANKLE_H
 
@@ -349,8 +350,11 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
                     since = t - t_land[kc]
                     if since < 0.12:
                         pitch = P_TOE * (1 - since / 0.12)
-                if swing_start is not None and swing_start - t < 0.15:
-                    pitch = -P_HEEL * (1 - max(swing_start - t, 0.0) / 0.15)
+                if swing_start is not None:
+                    # heel rise over the last 40 % of the stance (0.15-0.35 s)
+                    roll = min(max(0.4 * (swing_start - max(t_land[kc], 0.0)), 0.15), 0.35)
+                    if swing_start - t < roll:
+                        pitch = -P_HEEL * (1 - max(swing_start - t, 0.0) / roll) ** 1.5
                 if pitch >= 0:  # rolling about the heel (ankle fixed)
                     ankle[f, i] = base_a
                     toe[f, i] = base_a + foot(alpha0 + pitch, fwd_c)
@@ -377,6 +381,22 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     obl = (-0.012 * np.sin(math.pi * phase) * vnorm)[:, None] * np.array([0.0, 0.0, 1.0])
     hip_l = pel + HIP_HALF_W * p_left + obl
     hip_r = pel - HIP_HALF_W * p_left - obl
+    # the legs cannot be longer than thigh + shank: where a foot is far ahead or behind, the
+    # pelvis drops (smoothly: a running max of the needed drop, then a box average >= it)
+    reach = 0.995 * (THIGH + SHANK)
+    need = np.zeros(T)
+    for hip, ank in ((hip_l, ankle[0]), (hip_r, ankle[1])):
+        hd2 = np.sum((hip[:, :2] - ank[:, :2]) ** 2, axis=1)
+        z_max = ank[:, 2] + np.sqrt(np.maximum(reach * reach - hd2, 0.0))
+        need = np.maximum(need, hip[:, 2] - z_max)
+    if need.max() > 0:
+        w = max(int(round(0.08 * rate_hz)), 1)
+        padded = np.pad(need, w, mode="edge")
+        dil = np.max(np.lib.stride_tricks.sliding_window_view(padded, 2 * w + 1), axis=1)
+        drop = np.convolve(np.pad(dil, w, mode="edge"), np.ones(2 * w + 1) / (2 * w + 1),
+                           mode="valid")
+        down = drop[:, None] * np.array([0.0, 0.0, 1.0])
+        pel, hip_l, hip_r = pel - down, hip_l - down, hip_r - down
     lean = math.radians(4) * vnorm + (upper["lean_rad"] if upper is not None and "lean_rad"
                                       in upper else 0.0)
     tor_psi = psi - 0.8 * yaw_osc + (upper["torso_yaw"] if upper is not None and "torso_yaw"
@@ -440,8 +460,11 @@ def _walker(T: int, rate_hz: float, rng: np.random.Generator, mode: str = "walk"
     X[:, I["RWRI"]] = arms["r"][1] - 0.05 * t_left
     X[:, I["LHIP"]] = hip_l + 0.09 * p_fwd + 0.03 * p_left + 0.07 * up
     X[:, I["RHIP"]] = hip_r + 0.09 * p_fwd - 0.03 * p_left + 0.07 * up
-    X[:, I["LKNE"]] = knee_l + 0.08 * p_fwd + 0.02 * p_left
-    X[:, I["RKNE"]] = knee_r + 0.08 * p_fwd - 0.02 * p_left
+    # knee bulbs on the front of the knee: along the outer bisector of the knee angle
+    kdir_l = _unit(_unit(knee_l - hip_l) + _unit(knee_l - ankle[0]) + 0.15 * p_fwd)
+    kdir_r = _unit(_unit(knee_r - hip_r) + _unit(knee_r - ankle[1]) + 0.15 * p_fwd)
+    X[:, I["LKNE"]] = knee_l + 0.08 * kdir_l + 0.02 * p_left
+    X[:, I["RKNE"]] = knee_r + 0.08 * kdir_r - 0.02 * p_left
     X[:, I["LANK"]] = ankle[0] + 0.05 * p_left
     X[:, I["RANK"]] = ankle[1] - 0.05 * p_left
     X[:, I["LTOE"]] = toe[0]
