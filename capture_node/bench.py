@@ -6,7 +6,8 @@ compare, ``np.nonzero`` and a numpy log-parabola refinement): 320x240, 640x480 a
 and 40 markers, and a 4-camera tick (four 640x480 frames with 18 markers).  Frames rotate through a
 pool bigger than the L2 cache, so each frame is read from L3/DRAM as a freshly captured frame
 would be; ``floor_ms`` is one vectorised read of the same frames (the memory floor), ``floor_x`` the
-detector time over it.
+detector time over it.  ``*_min`` fields are the fastest pass (least disturbed on a shared
+machine), the others the median pass.
 
 Accuracy rows (``bench = detect-accuracy``): per estimator, RMS and max error per axis against
 the ground truth of rendered spots (pixel-integrated Gaussians, FWHM 3 px, peaks 120-220 DN,
@@ -36,8 +37,11 @@ def _pool(width, height, n_markers, rng, min_frames=4):
     return [np.ascontiguousarray(np.roll(base[i % 4], 7 * i, axis=1)) for i in range(n)]
 
 
-def _time_pool(fn, pool, repeat):
-    """Median over ``repeat`` passes of the ms per frame of fn(frame) over the pool."""
+def _time_pool(fn, pool, repeat, with_min=False):
+    """Median (and min) over ``repeat`` passes of the ms per frame of fn(frame) over the pool.
+
+    The minimum pass is the figure least disturbed by other processes on a shared machine.
+    """
     for f in pool[:4]:
         fn(f)
     runs = []
@@ -46,6 +50,8 @@ def _time_pool(fn, pool, repeat):
         for f in pool:
             fn(f)
         runs.append((time.perf_counter() - t0) / len(pool) * 1e3)
+    if with_min:
+        return float(np.median(runs)), float(np.min(runs))
     return float(np.median(runs))
 
 
@@ -91,14 +97,16 @@ def speed_rows(quick: bool) -> list[dict]:
         fast = Detector(w, h, threshold=20.0, background=spots.BACKGROUND_DN,
                         estimator="logparabola")
         cvb = OpenCVBaseline(20.0, spots.BACKGROUND_DN)
-        floor = _time_pool(frame_max, pool, repeat)
-        base = _time_pool(cvb.detect, pool, repeat)
+        floor, floor_min = _time_pool(frame_max, pool, repeat, True)
+        base, base_min = _time_pool(cvb.detect, pool, repeat, True)
         for impl, d in (("numba-gauss", det), ("numba-logparabola", fast)):
-            ms = _time_pool(d.detect, pool, repeat)
+            ms, ms_min = _time_pool(d.detect, pool, repeat, True)
             rows.append({"bench": "detect", "case": f"{w}x{h} n={n}", "impl": impl, "ms": ms,
                          "baseline_impl": "opencv", "baseline_ms": base,
                          "speedup": base / ms, "floor_ms": floor, "floor_x": ms / floor,
-                         "per_s": 1e3 / ms})
+                         "per_s": 1e3 / ms, "ms_min": ms_min, "baseline_ms_min": base_min,
+                         "floor_ms_min": floor_min, "speedup_min": base_min / ms_min,
+                         "floor_x_min": ms_min / floor_min})
         print(f"detect {w}x{h} n={n}: done", file=sys.stderr, flush=True)
     # a 4-camera tick: four different 640x480 frames, 18 markers each
     pool = _pool(640, 480, 18, rng, min_frames=16)
@@ -118,12 +126,14 @@ def speed_rows(quick: bool) -> list[dict]:
         for f in fr:
             frame_max(f)
 
-    ms = _time_pool(tick, ticks, repeat)
-    base = _time_pool(tick_cv, ticks, repeat)
-    floor = _time_pool(tick_floor, ticks, repeat)
+    ms, ms_min = _time_pool(tick, ticks, repeat, True)
+    base, base_min = _time_pool(tick_cv, ticks, repeat, True)
+    floor, floor_min = _time_pool(tick_floor, ticks, repeat, True)
     rows.append({"bench": "detect", "case": "4-camera tick 640x480 n=18", "impl": "numba-gauss",
                  "ms": ms, "baseline_impl": "opencv", "baseline_ms": base, "speedup": base / ms,
-                 "floor_ms": floor, "floor_x": ms / floor, "per_s": 1e3 / ms})
+                 "floor_ms": floor, "floor_x": ms / floor, "per_s": 1e3 / ms, "ms_min": ms_min,
+                 "baseline_ms_min": base_min, "floor_ms_min": floor_min,
+                 "speedup_min": base_min / ms_min, "floor_x_min": ms_min / floor_min})
     return rows
 
 
