@@ -44,7 +44,7 @@ log = logging.getLogger("lumocap.demo")
 N_CAMERAS = 4
 WALK_SEED = 7
 ARM_CAMERA = "arm"
-STARTUP_TIMEOUT_S = 60.0
+STARTUP_S = 12.0  # time the nodes get to start before the simulated scene begins
 TRIANGLE = "1.5x1.0"
 ROD_M = 1.5
 
@@ -148,7 +148,7 @@ def _compare_calibrations(est_path: Path, true_path: Path) -> dict:
 
 # ---------------------------------------------------------------------------
 def _write_studio(out: Path, ports: dict, calibration: Path, arm_session: Path | None,
-                  seconds: float) -> Path:
+                  seconds: float, epoch_ns: int) -> Path:
     lines = ['[studio]', 'name = "demo"', 'rate_hz = 60',
              f'sessions_dir = "{out}"', f'recorder_publish = "tcp://127.0.0.1:{ports["recorder"]}"',
              '']
@@ -156,7 +156,7 @@ def _write_studio(out: Path, ports: dict, calibration: Path, arm_session: Path |
         cid = f"cam{i + 1}"
         lines += ['[[camera]]', f'id = "{cid}"',
                   f'source = "sim:builtin:walk?seconds={seconds + 30:g}&seed={WALK_SEED}'
-                  f'&cameras={N_CAMERAS}"',
+                  f'&cameras={N_CAMERAS}&epoch_ns={epoch_ns}"',
                   f'publish = "tcp://127.0.0.1:{ports[cid]}"', 'fps = 60', '']
     if arm_session is not None:
         lines += ['[[camera]]', f'id = "{ARM_CAMERA}"', f'source = "replay:{arm_session}"',
@@ -322,7 +322,10 @@ def run(args) -> dict:
                                                           "tracker_control", "synth",
                                                           "synth_command", "recorder"]
     ports = {n: free_port() for n in names}
-    studio = _write_studio(out, ports, cal_used, arm_session if have_arm else None, args.seconds)
+    # scene time 0 of every simulated camera, far enough ahead for the nodes to start
+    epoch_ns = time.time_ns() + int(STARTUP_S * 1e9)
+    studio = _write_studio(out, ports, cal_used, arm_session if have_arm else None, args.seconds,
+                           epoch_ns)
     session = out / "session"
     procs = Processes(logs)
     live = report.setdefault("capture", {})
@@ -345,7 +348,9 @@ def run(args) -> dict:
                                                                       "tracker", "synth",
                                                                       "recorder"]]
             st["live_seconds"] = args.seconds
-            nodes = _collect_status(endpoints, args.seconds, set())
+            st["epoch_ns"] = epoch_ns
+            listen_s = (epoch_ns - time.time_ns()) * 1e-9 + args.seconds + 1.0
+            nodes = _collect_status(endpoints, listen_s, set())
             report["nodes"] = nodes
             st["died_early"] = procs.dead()
     finally:

@@ -15,6 +15,12 @@
 * or a session directory written with ``simulate --frames``: its stored
   ``frame/<cam>`` frames are played back.
 
+``epoch_ns`` (CLOCK_REALTIME ns) puts scene time 0 of every camera of a live
+studio at the same instant, as real cameras watch the same world: it replaces
+``t0_ns``, and a source opened later starts at the current scene time (the
+frames it missed are skipped without rendering, like a camera switched on
+late), so frame counters and times agree across capture nodes.
+
 ``offset_s`` (constructor) overrides ``offset_ms``: a capture node passes its
 ``[[camera]] time_offset_s`` there.
 
@@ -34,7 +40,7 @@ from ..errors import InputError
 
 _KEYS = {"seconds": float, "seed": int, "cameras": int, "calibration": str, "rate": float,
          "noise": float, "drop": float, "offset_ms": float, "stray": int, "exposure_ms": float,
-         "loop": int}
+         "loop": int, "epoch_ns": int}
 
 
 def parse_spec(spec: str) -> tuple[str, dict]:
@@ -102,6 +108,9 @@ class SimFrameSource:
                                  exposure_s=self.exposure_s, stray=p.get("stray", 0))
         self.n_frames = self.actor.n_frames
         self.loop = bool(p.get("loop", 0))
+        self.epoch_ns = p.get("epoch_ns")
+        if self.epoch_ns is not None:
+            self.t0_ns = int(self.epoch_ns)
 
     def _open_session(self, path: Path) -> None:
         from ..sessions import SessionReader
@@ -137,6 +146,12 @@ class SimFrameSource:
         k = 0
         T = self.n_frames
         a = self.actor
+        if self.epoch_ns is not None:  # live studio: start at the current scene time
+            import time
+
+            k = max(0, int((time.time_ns() - self.t0_ns) * 1e-9 * self.rate_hz))
+            if self.drop > 0:  # keep the drop pattern of the frames skipped
+                self._drop_rng.random(max(0, k - 1))
         while True:
             if k >= T and not self.loop:
                 return
