@@ -32,6 +32,8 @@ def register(sub) -> None:
                    help="variance of one silhouette sample")
     p.add_argument("--adaptive", action="store_true",
                    help="velocity-adaptive multi-scale measurements (thesis §4.1)")
+    p.add_argument("--refine-shape", action="store_true",
+                   help="estimate the upper-arm and forearm lengths online (beyond the thesis)")
     p.add_argument("--init-frame", type=int, action="append", default=[],
                    help="restart from the known pose at this frame (the thesis's keypress); "
                         "repeatable")
@@ -77,7 +79,7 @@ def cmd_track_arm(args) -> dict:
             raise InputError(f"--background frame {i} is {f.shape[1]}x{f.shape[0]}, camera "
                              f"{cam.id!r} is {cam.width}x{cam.height}")
     bg = BackgroundModel.from_frames(bg_frames)
-    cfg = TrackerConfig(adaptive=args.adaptive)
+    cfg = TrackerConfig(adaptive=args.adaptive, refine_shape=args.refine_shape)
     if args.q_accel is not None:
         cfg.q_accel = args.q_accel
     if args.r_sample is not None:
@@ -100,6 +102,9 @@ def cmd_track_arm(args) -> dict:
                "lost_frames": states.count("lost"), "init_frames": states.count("init"),
                "ms_per_frame": spent / n * 1e3, "out": str(args.out), "camera": cam.id,
                "rate_hz": args.rate}
+    if args.refine_shape:
+        summary["L_upper_m"] = float(results[-1].shape[0])
+        summary["L_fore_m"] = float(results[-1].shape[1])
     truth = load_ground_truth(args.source)
     if truth is not None:
         s = score(results, truth, cam)

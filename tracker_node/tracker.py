@@ -85,6 +85,12 @@ class TrackerConfig:
     roi: bool = True  # segment only around the predicted arm while tracking
     #: residual scale above which a sample's variance grows as (h / c)² (0: off, as the thesis)
     robust_c: float = 0.2
+    #: beyond the thesis (§4.1 future work): estimate the 7 shape parameters online as
+    #: random-walk states of the filter (their Jacobian columns by central differences)
+    refine_shape: bool = False
+    shape_sd0_m: float = 0.02  # prior std of the supplied lengths and radii
+    shape_q: float = 0.0  # random-walk variance per second (m²/s); 0: constant
+    shape_params: tuple = (0, 1)  # which of L12 L23 L34 r12 r21 r23 r32 (indices)
     impl: str = "numba"
 
 
@@ -99,6 +105,7 @@ class TrackResult:
     fit: float
     n_valid: int
     estimate_rad: np.ndarray = field(default=None)  # the filter's own (also while lost)
+    shape: np.ndarray = field(default=None)  # the 7 shape parameters in use
 
 
 class ArmTracker:
@@ -142,8 +149,14 @@ class ArmTracker:
         self.dt = 1.0 / rate_hz
         self.seg = Segmenter(background, k_sigma=self.cfg.k_sigma, alpha=self.cfg.alpha,
                              sigma_px=self.cfg.sigma_px, impl=self.cfg.impl)
-        self.F, self.Q = constant_velocity(4, self.dt, self.cfg.q_accel)
-        self.H8 = np.zeros((0, 8))
+        F, Q = constant_velocity(4, self.dt, self.cfg.q_accel)
+        self.ns = len(self.cfg.shape_params) if self.cfg.refine_shape else 0
+        self._sidx = np.asarray(self.cfg.shape_params, int)
+        n = 8 + self.ns
+        self.F, self.Q = np.eye(n), np.zeros((n, n))
+        self.F[:8, :8], self.Q[:8, :8] = F, Q
+        self.Q[8:, 8:] = np.eye(self.ns) * self.cfg.shape_q * self.dt
+        self._shape0 = arm.shape
         self.frame_index = -1
         self.last_silhouette = None
         self.init()
@@ -152,8 +165,9 @@ class ArmTracker:
     def init(self, theta_rad=None) -> None:
         """(Re)start from the known pose (the thesis's keypress)."""
         th = self.arm.theta0_rad if theta_rad is None else np.asarray(theta_rad, float)
-        self.x = np.concatenate([th, np.zeros(4)])
-        self.P = np.diag([self.cfg.p0_angle] * 4 + [self.cfg.p0_vel] * 4)
+        self.x = np.concatenate([th, np.zeros(4), np.zeros(self.ns)])
+        self.P = np.diag([self.cfg.p0_angle] * 4 + [self.cfg.p0_vel] * 4
+                         + [self.cfg.shape_sd0_m ** 2] * self.ns)
         self.state = "init"
         self._good = 0
         self._bad = 0
@@ -161,22 +175,50 @@ class ArmTracker:
         self.last_good_P = self.P.copy()
 
     # -- measurements ---------------------------------------------------
-    def measure(self, sil: np.ndarray, theta: np.ndarray, scale: int = 1):
+    def arm_at(self, x) -> ArmModel:
+        """The arm model with the shape of state x (the supplied one unless refining)."""
+        if not self.ns:
+            return self.arm
+        shape = self._shape0.copy()
+        shape[self._sidx] += x[8:]
+        return self.arm.with_shape(np.maximum(shape, 0.5 * self._shape0))
+
+    def _hyp(self, theta, widen: float = 4.0):
+        """A restart hypothesis (x, P) at θ that keeps the current shape estimate."""
+        x = np.concatenate([theta, np.zeros(4), self.x[8:]])
+        P = np.zeros((len(x), len(x)))
+        P[:8, :8] = np.diag([self.cfg.p0_angle * widen] * 4 + [self.cfg.p0_vel] * 4)
+        P[8:, 8:] = self.P[8:, 8:]
+        return x, P
+
+    def measure(self, sil: np.ndarray, theta: np.ndarray, scale: int = 1, x=None):
         """Residuals h (S,), Jacobian C (S, 8) and the valid mask of the samples at θ.
 
         ``scale`` > 1 is the coarse measurement of thesis §4.1: offsets across
         × scale on the silhouette blurred with σ × scale (see :meth:`silhouette`).
         """
         across = np.asarray(self.cfg.across_px, float) * scale
-        c = arm_contour(self.arm, self.cam, theta)
+        arm = self.arm if x is None else self.arm_at(x)
+        c = arm_contour(arm, self.cam, theta)
         uv, duv, off = sample_points(c, self.cfg.along, across)
         self._uv = uv
         val, grad = bilinear_grad(sil, uv, self.cfg.impl)
         ok = np.isfinite(val)
         expected = self._expected(off, scale)
         h = np.where(ok, val - expected, 0.0)
-        C = np.zeros((len(h), 8))
+        C = np.zeros((len(h), 8 + self.ns))
         C[:, :4] = np.einsum("sa,sal->sl", grad, duv)
+        if self.ns and x is not None:
+            step = 1e-4
+            for k in range(self.ns):
+                xs = x.copy()
+                xs[8 + k] += step
+                up = sample_points(arm_contour(self.arm_at(xs), self.cam, theta),
+                                   self.cfg.along, across)[0]
+                xs[8 + k] -= 2 * step
+                dn = sample_points(arm_contour(self.arm_at(xs), self.cam, theta),
+                                   self.cfg.along, across)[0]
+                C[:, 8 + k] = np.einsum("sa,sa->s", grad, (up - dn) / (2 * step))
         C[~ok] = 0
         return h, C, ok
 
@@ -200,11 +242,11 @@ class ArmTracker:
         return self._coarse[scale]
 
     def _image_speed_px(self, x) -> float:
-        c = arm_contour(self.arm, self.cam, x[:4])
-        return float(np.abs(np.einsum("bekl,l->bek", c.d_ends, x[4:])).max() * self.dt)
+        c = arm_contour(self.arm_at(x), self.cam, x[:4])
+        return float(np.abs(np.einsum("bekl,l->bek", c.d_ends, x[4:8])).max() * self.dt)
 
     def _fit(self, sil, x):
-        h, _, ok = self.measure(sil, x[:4])
+        h, _, ok = self.measure(sil, x[:4], 1, x)
         return fit_quality(h[ok])
 
     def _update(self, x0, P0, scales=None):
@@ -218,7 +260,7 @@ class ArmTracker:
         ok = None
         for it, sc in enumerate(scales):
             x_lin = xi
-            h, C, ok = self.measure(self.silhouette(sc), xi[:4], sc)
+            h, C, ok = self.measure(self.silhouette(sc), xi[:4], sc, xi)
             if not ok.any():
                 return x0, P0, 1.0, 0
             R = np.full(len(h), self.cfg.r_sample)
@@ -227,7 +269,7 @@ class ArmTracker:
                 # sees an occluder, the torso or the other arm, not this arm's edge
                 R *= np.maximum(1.0, (h / self.cfg.robust_c) ** 2)
             xi, Pi, _ = update_implicit(x0, P0, h, C, R, None if it == 0 else xi)
-        xi[4:] = np.clip(xi[4:], -THETA_DOT_MAX, THETA_DOT_MAX)
+        xi[4:8] = np.clip(xi[4:8], -THETA_DOT_MAX, THETA_DOT_MAX)
         # the fit at the posterior, to first order from the last linearisation (scale 1):
         # saves a contour evaluation per frame
         h_post = h + C @ (xi - x_lin)
@@ -278,9 +320,9 @@ class ArmTracker:
         if self.state == "lost":
             # try again from the last good estimate (the arm is usually still near it
             # after an occlusion) and from the known pose; keep the best fitting hypothesis
-            P0 = np.diag([cfg.p0_angle * 4] * 4 + [cfg.p0_vel] * 4)
             for start in (self.last_good[:4], self.arm.theta0_rad):
-                xr, Pr, fr = np.concatenate([start, np.zeros(4)]), P0, 1.0
+                xr, Pr = self._hyp(start)
+                fr = 1.0
                 try:
                     for _ in range(2):
                         xr, Pr = predict(xr, Pr, self.F, self.Q)
@@ -290,7 +332,7 @@ class ArmTracker:
                 if fr < fit:
                     x, P, fit, nv = xr, Pr, fr, nr
             x = x.copy()
-            x[4:] = 0.0  # do not coast on velocities while lost
+            x[4:8] = 0.0  # do not coast on velocities while lost
         if not np.isfinite(x).all() or not np.isfinite(P).all():
             x, P, fit = self.last_good.copy(), self.last_good_P.copy(), 1.0
         self.x, self.P = x, P
@@ -304,16 +346,16 @@ class ArmTracker:
         elif self._bad >= cfg.lost_frames:
             self.state = "lost"
             # entering lost: widen the covariance so that the filter can re-acquire
-            self.P = np.diag([cfg.p0_angle * 4] * 4 + [cfg.p0_vel] * 4)
-            self.x = self.x.copy()
-            self.x[4:] = 0.0
+            self.x, self.P = self._hyp(self.x[:4])
         if self.state != "lost" and not bad:
             self.last_good, self.last_good_P = self.x.copy(), self.P.copy()
         out = self.last_good if self.state == "lost" else self.x
         Pout = self.last_good_P if self.state == "lost" else self.P
-        J = arm_joints(self.arm, out[:4])
-        return TrackResult(self.frame_index, out[:4].copy(), out[4:].copy(), J,
-                           np.diag(Pout).copy(), self.state, fit, nv, self.x[:4].copy())
+        arm = self.arm_at(out)
+        J = arm_joints(arm, out[:4])
+        return TrackResult(self.frame_index, out[:4].copy(), out[4:8].copy(), J,
+                           np.diag(Pout)[:8].copy(), self.state, fit, nv, self.x[:4].copy(),
+                           arm.shape)
 
 
 FIT_KEEP = 0.8

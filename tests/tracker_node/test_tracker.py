@@ -83,3 +83,25 @@ def test_bad_input(scene):
     tr = ArmTracker(arm, cam, bg)
     with pytest.raises(ValueError, match="640x480"):
         tr.step(np.zeros((480, 640, 3), np.uint8))
+
+
+def test_online_shape_refinement():
+    """Lengths supplied 2 cm too long converge (640×480; at 320×240 the forearm does not)."""
+    from tracker_node.tracker import TrackerConfig
+    arm = armsim.default_arm()
+    cam = armsim.thesis_camera(640, 480)
+    rng = np.random.default_rng(4)
+    sc = armsim.make_scene(arm, cam, rng=rng)
+    bg = BackgroundModel.from_frames([armsim.render_frame(sc, arm.theta0_rad, 0.0, person=False,
+                                                          rng=rng) for _ in range(10)])
+    wrong = arm.with_shape(arm.shape + [0.02, 0.02, 0, 0, 0, 0, 0])
+    tr = ArmTracker(wrong, cam, bg, 30.0, TrackerConfig(refine_shape=True))
+    t = np.arange(90) / 30
+    th = armsim.trajectory(arm, "reach", t)
+    for i in range(len(t)):
+        r = tr.step(armsim.render_frame(sc, th[i], t[i], rng=rng))
+    assert r.cov_diag.shape == (8,) and tr.x.shape == (10,)
+    err = np.abs(r.shape[:2] - arm.shape[:2])
+    assert err.max() < 0.008, err  # from 2 cm
+    hand = forward_kinematics(arm, th[-1])[0][3]
+    assert np.linalg.norm(r.joints_m[3] - hand) < 0.03
