@@ -227,6 +227,24 @@ class Grouper:
                 return -1
         return self._merge(target_tid, own, merged)
 
+    def forget_before(self, t: int) -> None:
+        """Drop segments ended before frame t, and thread state that only they held (live)."""
+        tab = self.table
+        gone = [s for s in tab.t0 if tab.t1(s) < t]
+        tab.forget_before(t)
+        for s in gone:
+            tid = self.thread_of.pop(s, None)
+            if tid is not None and tid in self.members:
+                self.members[tid].discard(s)
+                if not self.members[tid]:
+                    del self.members[tid]
+                    self.point_frames.pop(tid, None)
+                    self.history.pop(tid, None)
+        for tid, pf in self.point_frames.items():
+            if pf and min(pf) < t:
+                self.point_frames[tid] = {f for f in pf if f >= t}
+        self._failed = {k: v for k, v in self._failed.items() if v >= t}
+
     # -- geometry ------------------------------------------------------------
     def pair_error(self, sa: int, sb: int, t: int, w: int | None = None
                    ) -> tuple[float, float, int]:

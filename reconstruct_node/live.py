@@ -192,13 +192,7 @@ class LiveReconstructor:
         res[lab[ok]] = fr.residual_m[ok]
         sup[lab[ok]] = fr.support[ok]
         if t % 120 == 0 and t > self.keep_frames:
-            self.table.forget_before(t - self.keep_frames)
-            lo = t - self.keep_frames
-            for u in list(self.grouper.point_frames):
-                pf = self.grouper.point_frames[u]
-                if pf and max(pf) < lo:
-                    del self.grouper.point_frames[u]
-            self.grouper._failed = {k: v for k, v in self.grouper._failed.items() if v >= lo}
+            self.grouper.forget_before(t - self.keep_frames)
         return LiveFrame(frame, xyz, res, sup, fr.xyz_m[~ok].reshape(-1, 3), t_ns,
                          sum(1 for c in self.ids if c in uv_by_cam))
 
