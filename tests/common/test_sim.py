@@ -453,3 +453,16 @@ def test_simulate_real_marker_data(tmp_path):
     md = read_markers(tmp_path / "real" / "ground_truth" / "markers.c3d")
     assert np.isfinite(md.xyz_m).mean() > 0.95
     assert min(s["visible_fraction"].values()) > 0.3
+
+
+def test_sim_frame_source_epoch_starts_at_scene_time():
+    import time
+
+    from common.sim.frames import SimFrameSource
+
+    epoch = time.time_ns() - 1_000_000_000  # the studio's scene started a second ago
+    src = SimFrameSource(f"builtin:walk?seconds=3&seed=2&epoch_ns={epoch}", "cam1")
+    k, t_ns, img = next(iter(src))
+    assert 55 <= k <= 120 and t_ns == epoch + round(k / 60 * 1e9)
+    ref = SimFrameSource("builtin:walk?seconds=3&seed=2", "cam1")
+    assert np.array_equal(ref.actor.xyz_m, src.actor.xyz_m)  # the same scene
