@@ -41,12 +41,14 @@ def _truth(session: Path):
     return hand, occ
 
 
-def run_sequence(session: Path, cfg: TrackerConfig | None = None):
+def run_sequence(session: Path, cfg: TrackerConfig | None = None, length_error_m: float = 0.0):
     from common.calibration import load_calibration
     from common.sessions import SessionReader
 
     cam = load_calibration(session / "ground_truth" / "calibration.toml").cameras[0]
     arm = load_arm(session / "arm.toml")
+    if length_error_m:  # the supplied model's upper-arm and forearm lengths are off
+        arm = arm.with_shape(arm.shape + [length_error_m, length_error_m, 0, 0, 0, 0, 0])
     bg = BackgroundModel.from_frames(list(itertools.islice(
         open_frames(f"replay:{session}", background=True), 60)))
     rate = SessionReader(session).rate_hz
@@ -57,12 +59,12 @@ def run_sequence(session: Path, cfg: TrackerConfig | None = None):
 
 def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img: Path | None,
              cfg: TrackerConfig | None = None, tag: str = "", rate_hz: float = 30.0,
-             loose: bool = False) -> dict:
+             loose: bool = False, length_error_m: float = 0.0) -> dict:
     session = out / f"{traj}-{width}-{rate_hz:g}{'-loose' if loose else ''}"
     if not (session / "ground_truth" / "arm.csv").exists():
         write_arm_session(session, seconds=seconds, trajectory=traj, width=width, height=height,
                           rate_hz=rate_hz, loose=loose, rng=7)
-    results, spent, cam, rate = run_sequence(session, cfg)
+    results, spent, cam, rate = run_sequence(session, cfg, length_error_m)
     hand, occ = _truth(session)
     s = score(results, hand, cam)
     states = [r.state for r in results]
@@ -71,6 +73,8 @@ def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img:
            "lost_frames": states.count("lost"),
            "hand_rms_m": s["hand_rms_m"], "depth_rms_m": s["depth_rms_m"],
            "hand_max_m": s["hand_max_m"], "ms_per_frame": spent / len(results) * 1e3}
+    if results[-1].shape is not None and (cfg is not None and cfg.refine_shape):
+        row["L_upper_m"], row["L_fore_m"] = float(results[-1].shape[0]), float(results[-1].shape[1])
     est = np.array([r.joints_m[3] for r in results])
     t = np.arange(len(results)) / rate
     if traj == "reach":
@@ -157,6 +161,12 @@ def main(argv=None) -> int:
         rows.append(evaluate(traj, secs, w, h, out, img))
         if traj == "rectangle":
             rows.append(evaluate(traj, secs, w, h, out, img, tag="-loose", loose=True))
+        if traj in ("rectangle", "reach"):
+            # beyond the thesis: the supplied lengths 2 cm too long, without and with the
+            # online refinement of the upper-arm and forearm lengths
+            rows.append(evaluate(traj, secs, w, h, out, img, tag="-L+2cm", length_error_m=0.02))
+            rows.append(evaluate(traj, secs, w, h, out, img, TrackerConfig(refine_shape=True),
+                                 tag="-L+2cm-refined", length_error_m=0.02))
         if traj == "wave":
             # fast motion relative to the frame rate: the same wave seen at 15 Hz, with
             # and without the velocity-adaptive multi-scale measurements (thesis §4.1)
