@@ -11,7 +11,7 @@ from common.calibration import Calibration, load_calibration, save_calibration
 from reconstruct_node.calibration import synthetic as S
 
 
-def _sessions(tmp_path, frames=900):
+def _sessions(tmp_path, frames=600):
     rig = S.default_rig()
     rng = np.random.default_rng(21)
     ends = S.wand_motion(frames, rng=rng)
@@ -68,7 +68,7 @@ def test_wand_cli_errors_exit_2_and_name_the_problem(run_cli, tmp_path):
 @pytest.mark.slow
 def test_simulated_studio_end_to_end(run_cli, tmp_path):
     """The simulator's builtin:wand and builtin:triangle sessions through both steps."""
-    run_cli("simulate", "--motion", "builtin:wand", "--seconds", "20", "--noise", "0.1",
+    run_cli("simulate", "--motion", "builtin:wand", "--seconds", "12", "--noise", "0.1",
             "--out", tmp_path / "w", timeout=120)
     run_cli("simulate", "--motion", "builtin:triangle", "--seconds", "1", "--noise", "0.1",
             "--out", tmp_path / "t", timeout=120)

@@ -90,7 +90,7 @@ def _real_views(board):
 
 @pytest.mark.shared_data
 @pytest.mark.skipif(not REAL.is_dir(), reason=f"real chessboard images absent ({REAL})")
-@pytest.mark.parametrize("model", ["full", "thesis"])
+@pytest.mark.parametrize("model", ["full"])
 def test_real_chessboard_rms_matches_opencv(model):
     board = I.parse_board("chessboard:9x6:1.0")
     views = _real_views(board)

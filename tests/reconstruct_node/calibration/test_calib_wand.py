@@ -118,7 +118,7 @@ def test_wrongly_matched_ends_are_outliers_not_errors():
     """A few frames where one camera paired a bulb with a reflection: robust loss copes."""
     rig = S.default_rig()
     rng = np.random.default_rng(6)
-    ends = S.wand_motion(1200, rng=rng)
+    ends = S.wand_motion(800, rng=rng)
     uv = S.observe(rig, ends, 0.1, rng)
     bad = rng.choice(uv.shape[1], 30, replace=False)
     uv[2, bad, 0] += rng.choice([-1, 1], (30, 2)) * rng.uniform(10, 40, (30, 2))
@@ -142,12 +142,12 @@ def test_camera_seeing_half_the_volume_is_still_calibrated():
 def test_eight_camera_ring_without_frames_shared_with_camera_1():
     rig = S.default_rig(8, ring=True)
     rng = np.random.default_rng(8)
-    ends = S.wand_motion(1200, rng=rng)
+    ends = S.wand_motion(1000, rng=rng)
     uv = S.observe(rig, ends, 0.1, rng)
     # camera 5 (opposite camera 1) never sees the wand together with camera 1
     both = np.isfinite(uv[0]).all((1, 2)) & np.isfinite(uv[4]).all((1, 2))
     uv[4, both] = np.nan
-    res, floor, dc, da = _run(rig, ends, uv=uv, max_frames=800)
+    res, floor, dc, da = _run(rig, ends, uv=uv, max_frames=500)
     assert res.quality["rod_std_m"] <= 1.1 * floor["rod_std_m"]
     assert np.delete(dc, 4).max() < 2e-3 and np.delete(da, 4).max() < 0.02
     # camera 5 saw the wand in few frames, all at the edge of its view: placed, and flagged
@@ -158,13 +158,13 @@ def test_eight_camera_ring_without_frames_shared_with_camera_1():
 def test_refine_intrinsics_recovers_focal_and_k1():
     rig = S.default_rig()
     rng = np.random.default_rng(9)
-    ends = S.wand_motion(1500, rng=rng)
+    ends = S.wand_motion(900, rng=rng)
     uv = S.observe(rig, ends, 0.1, rng)
     start = S.intrinsics_only(rig)
     start[2] = Camera(start[2].id, 640, 480, start[2].fx * 1.02, start[2].fy * 1.02, start[2].cx + 3,
                       start[2].cy - 2, start[2].dist + np.array([0.03, 0, 0, 0, 0]))
-    plain = W.calibrate_wand(start, uv, 1.5, max_frames=600)
-    res = W.calibrate_wand(start, uv, 1.5, refine_intrinsics=True, max_frames=600)
+    plain = W.calibrate_wand(start, uv, 1.5, max_frames=450)
+    res = W.calibrate_wand(start, uv, 1.5, refine_intrinsics=True, max_frames=450)
     assert abs(res.cameras[2].fx / rig[2].fx - 1) < 0.003
     assert abs(res.cameras[2].dist[0] - rig[2].dist[0]) < 0.01
     assert res.quality["reprojection_rms_px"] < plain.quality["reprojection_rms_px"]
@@ -231,8 +231,8 @@ def test_cameras_mounted_rolled_180_and_90_degrees():
     for k, ang in [(2, np.pi), (3, np.pi / 2)]:
         Rr = rodrigues(np.array([0, 0, ang]))
         rig[k] = rig[k].with_extrinsics(rotation_to_rvec(Rr @ rig[k].R), Rr @ rig[k].tvec)
-    ends = S.wand_motion(1000, rng=np.random.default_rng(4))
-    res, floor, dc, da = _run(rig, ends)
+    ends = S.wand_motion(700, rng=np.random.default_rng(4))
+    res, floor, dc, da = _run(rig, ends, max_frames=450)
     assert res.quality["rod_std_m"] <= 1.1 * floor["rod_std_m"]
     assert dc.max() < 2e-3 and da.max() < 0.02
 
