@@ -165,7 +165,8 @@ def open_node_source(s: Settings, args):
         return LiveSource(spec, dev, s.fps, raise_on_first=False)
     src = open_source(spec, width=s.width, height=s.height, fps=s.fps, rate_hz=s.fps,
                       pixel_format=s.pixel_format, exposure=s.exposure, gain=s.gain,
-                      camera=s.id, paced=True)
+                      camera=s.id, paced=True,
+                      time_offset_s=s.time_offset_s if s.time_offset_s else None)
     if args.pace and not src.live:
         src = PacedSource(src, s.fps, args.loop)
     return src

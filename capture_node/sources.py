@@ -42,6 +42,7 @@ BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 STALL_S = 1.0
 PIXEL_FORMATS = ("GREY", "YUYV", "MJPG")
 MAX_CONSECUTIVE_BAD = 50
+STARTUP_FRAMES = 60
 
 
 @dataclass
@@ -273,7 +274,8 @@ class SimSource(FrameSource):
     detect``) they come as fast as they are rendered with ``t_ns = index / rate``.
     """
 
-    def __init__(self, spec: str, cam_id: str, rate_hz: float, paced: bool = False):
+    def __init__(self, spec: str, cam_id: str, rate_hz: float, paced: bool = False,
+                 offset_s: float | None = None):
         try:
             from common.sim.frames import SimFrameSource
         except ImportError as e:
@@ -281,12 +283,17 @@ class SimSource(FrameSource):
         super().__init__(f"sim:{spec}", rate_hz)
         self.paced = paced
         self.live = paced
-        t0 = time.time_ns() if paced else 0
-        self.sim = SimFrameSource(spec, cam_id, t0_ns=t0)
+        kw = {} if offset_s is None else {"offset_s": float(offset_s)}
+        # times relative to the take; a paced source adds its clock at the first read (after the
+        # node has loaded its kernels), unless the spec has a studio-wide epoch_ns
+        self.sim = SimFrameSource(spec, cam_id, t0_ns=0, **kw)
+        self.has_epoch = getattr(self.sim, "epoch_ns", None) is not None
         self.width, self.height = int(self.sim.width), int(self.sim.height)
         self.rate_hz = float(self.sim.rate_hz)
         self._it = iter(self.sim)
         self._prev = None
+        self._t0 = None
+        self._n = 0
 
     def read(self) -> Frame | None:
         try:
@@ -294,6 +301,15 @@ class SimSource(FrameSource):
         except StopIteration:
             self.state = "ended"
             return None
+        if self.paced and not self.has_epoch:
+            now = time.time_ns()
+            # the first frame is "now"; during start-up (lazy initialisations of the renderer)
+            # a frame more than 2 periods late re-anchors the clock instead of piling up latency
+            if self._t0 is None or (self._n < STARTUP_FRAMES
+                                    and now - (t_ns + self._t0) > 2e9 / self.rate_hz):
+                self._t0 = now - t_ns
+            t_ns += self._t0
+        self._n += 1
         if self.paced:
             wait = (t_ns - time.time_ns()) * 1e-9
             if wait > 0:
@@ -491,7 +507,7 @@ class LiveSource(FrameSource):
 def open_source(spec: str, *, width: int = 640, height: int = 480, fps: float = 60.0,
                 rate_hz: float | None = None, pixel_format: str = "GREY",
                 exposure: float = -1.0, gain: float = -1.0, camera: str = "cam",
-                paced: bool = False) -> FrameSource:
+                paced: bool = False, time_offset_s: float | None = None) -> FrameSource:
     """The :class:`FrameSource` of a SPEC §2 source string.
 
     ``rate_hz`` (default ``fps``) numbers offline frames; ``paced`` makes ``sim:`` deliver frames
@@ -519,7 +535,7 @@ def open_source(spec: str, *, width: int = 640, height: int = 480, fps: float = 
     if scheme == "images":
         return ImagesSource(rest, rate)
     if scheme == "sim":
-        return SimSource(rest, camera, rate, paced=paced)
+        return SimSource(rest, camera, rate, paced=paced, offset_s=time_offset_s)
     if scheme == "replay":
         return ReplaySource(rest, camera, rate_hz)
     raise InputError(f"source {spec!r}: unknown scheme {scheme!r} (v4l2, video, images, sim, "
