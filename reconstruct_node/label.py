@@ -80,7 +80,7 @@ class LabelRules:
     swap_frames: int = 5
     init_max_cost: float = 6.0  # mean squared z-score of the anatomical fit
     template_sigma_m: float = 0.06
-    init_every: int = 15  # live: frames between two initial-labelling attempts
+    init_every: int = 30  # live: frames between two initial-labelling attempts
 
 
 def _d(a, b):
