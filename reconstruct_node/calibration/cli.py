@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import sys
-from pathlib import Path
 
 from common.errors import InputError
 
@@ -68,8 +67,6 @@ def register(sub) -> None:
 
 # ---------------------------------------------------------------------------
 def _wand(args) -> dict:
-    import numpy as np
-
     from common.calibration import Calibration, load_calibration, save_calibration
 
     from . import report as R
@@ -98,6 +95,11 @@ def _wand(args) -> dict:
                         if not k.startswith("wand_") and k != "method"}}
     out = cal.merged(Calibration(res.cameras, res.world))
     out.world = res.world
+    for c in out.cameras:
+        if c.id not in ids:
+            res.warnings.append(f"camera {c.id} of {args.calibration} has no dots stream in the "
+                                f"session: written without extrinsics")
+            c.rvec = c.tvec = None
     save_calibration(out, args.out)
     fig = W.wand_figures(res.cameras, res.uv_px, args.rod_length)
     plots = [str(R.plot_wand_rod(R.plot_path(args.out, "wand_rod"), fig["rod_m"], fig["mid_m"],
@@ -122,8 +124,6 @@ def _wand(args) -> dict:
 
 
 def _floor(args) -> dict:
-    import numpy as np
-
     from common.calibration import Calibration, load_calibration, save_calibration
 
     from . import floor as FL
