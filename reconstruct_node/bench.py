@@ -16,11 +16,14 @@ Rows (SPEC §2):
 
 Data: the simulator's walking actor, the default studio rig, projected dots
 with 0.1 px noise and body occlusion (:mod:`reconstruct_node.simdots`); 40
-markers = the 18 plus 22 extra markers rigidly offset from body markers.
+markers = the first 40 of the real CMU 07_01 41-marker set when
+``../shared/data`` is present (no occlusion model for it), else the 18 plus 22
+extra markers at random offsets from body markers.
 """
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -85,12 +88,22 @@ def _extra_markers(xyz18: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return xyz18[:, base] + off[None]
 
 
+REAL_41 = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "markers_c3d_trc" \
+    / "cmu" / "07_01.c3d"
+
+
 def _data(n_cams: int, seconds: float, n_markers: int = 18, offsets=None):
     from common.sim.actors import make_actor
     from common.sim.rig import default_rig
 
     xyz = make_actor("builtin:walk", seconds=seconds, rate_hz=60.0, rng=0).xyz_m
-    if n_markers > 18:
+    if n_markers > 18 and REAL_41.is_file():
+        # the real CMU 41-marker set (first n_markers), 120 Hz taken every other frame
+        from common.markers import read_markers
+
+        raw = read_markers(REAL_41).xyz_m[::2, :n_markers]
+        xyz = raw - np.array([np.nanmean(raw[..., 0]), np.nanmean(raw[..., 1]), 0.0])
+    elif n_markers > 18:
         xyz = np.concatenate([xyz, _extra_markers(xyz, n_markers - 18)], axis=1)
     cams = default_rig(n_cams).cameras
     frames, _ = project_dots(cams, xyz, noise_px=0.1, occlude=n_markers == 18, seed=1,
@@ -159,17 +172,20 @@ def run(quick: bool) -> list[dict]:
     from .live import LiveReconstructor
 
     lr = LiveReconstructor(cams)
-    lat = []
+    lat, labelled = [], []
     for k, fr in enumerate(frames):
         uv = {c.id: fr[i] for i, c in enumerate(cams)}
         t0 = time.perf_counter()
-        lr.step(k, uv)
+        lf = lr.step(k, uv)
         lat.append(1e3 * (time.perf_counter() - t0))
+        labelled.append(lr.labeller.state.initialized)
     lat = np.array(lat[10:])
+    after = np.array(lat)[np.array(labelled[10:])]
     rows.append({"bench": "reconstruct", "case": "live step 4cam x 18",
                  "impl": "LiveReconstructor.step", "ms": float(np.median(lat)),
                  "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()),
-                 "budget_ms_60hz": 1e3 / 60})
+                 "p99_ms_labelled": float(np.percentile(after, 99)) if after.size else
+                 float("nan"), "budget_ms_60hz": 1e3 / 60})
     # unsynchronized cameras: offsets up to half a frame
     off = np.array([0.0, 0.5, -0.35, 0.25])
     cu, xu, fu = _data(4, seconds, offsets=off)
