@@ -95,3 +95,26 @@ def test_wand_cli_4_cameras_3600_frames_within_60_s(run_cli, tmp_path):
             "--json", tmp_path / "s.json", timeout=60)
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["quality"]["frames_adjusted"] >= 3000 and s["quality"]["seconds"] < 60
+
+
+def test_read_dots_session_aligns_by_trigger_and_by_time(tmp_path):
+    from common.messages import encode, topic
+    from common.sessions import SessionWriter
+    from reconstruct_node.calibration.report import read_dots_session
+
+    w = SessionWriter(tmp_path / "s", rate_hz=60.0)
+    t0 = 1_700_000_000_000_000_000
+    d = np.array([[10.0, 20.0, 100.0], [30.0, 40.0, 100.0]], np.float32)
+    for k in range(5):  # cam a: counter starts at 100, trigger fired at its frame 100
+        w.write(topic("dots", "a"), encode("dots", "ca", k, t0 + k * 16_666_667, cam="a",
+                                           frame=100 + k, width=640, height=480, dots=d,
+                                           dropped=0, trigger=100))
+    for k in (0, 1, 3, 4):  # cam b: counter from 7, trigger at 7, frame 2 lost
+        w.write(topic("dots", "b"), encode("dots", "cb", k, t0 + k * 16_666_667, cam="b",
+                                           frame=7 + k, width=640, height=480, dots=d[:1],
+                                           dropped=int(k == 3), trigger=7))
+    w.close()
+    ids, frames, sizes = read_dots_session(tmp_path / "s")
+    assert ids == ["a", "b"] and sizes["a"] == (640, 480)
+    assert [len(f) if f is not None else None for f in frames[1]] == [1, 1, None, 1, 1]
+    assert all(len(f) == 2 for f in frames[0])

@@ -134,3 +134,28 @@ def test_real_cli_writes_intrinsics_and_plot(run_cli, tmp_path):
     assert not cam.has_extrinsics and cam.fx == cam.fy and cam.dist[1:].tolist() == [0, 0, 0, 0]
     assert s["rms_px"] < 0.5 and Path(s["plots"][0]).is_file()
     assert "RMS" in cp.stdout
+
+
+@pytest.mark.shared_data
+@pytest.mark.skipif(not REAL.is_dir(), reason=f"real chessboard images absent ({REAL})")
+def test_video_source_reads_frames(tmp_path):
+    path = tmp_path / "board.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (640, 480))
+    if not vw.isOpened():
+        pytest.skip("no MJPG writer in this OpenCV build")
+    for p in sorted(REAL.glob("left0*.jpg")):
+        vw.write(cv2.imread(str(p)))
+    vw.release()
+    frames = list(I.iter_source(f"video:{path}", max_frames=100))
+    assert len(frames) == 9 and frames[0][1].shape == (480, 640)
+    board = I.parse_board("chessboard:9x6:0.025")
+    assert sum(I.detect_chessboard(g, board) is not None for _, g in frames) >= 7
+
+
+def test_bad_sources_are_input_errors(tmp_path):
+    with pytest.raises(InputError, match="no files match"):
+        list(I.iter_source(f"images:{tmp_path}/*.png"))
+    with pytest.raises(InputError, match="no such file"):
+        list(I.iter_source(f"video:{tmp_path}/x.avi"))
+    with pytest.raises(InputError, match="expected images:GLOB"):
+        list(I.iter_source("rtsp://x"))
