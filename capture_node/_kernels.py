@@ -446,9 +446,26 @@ def _plateau(img, y0, x0, v16, stack, visit, vid, H, W):
 
 @njit(cache=True)
 def _B_span(img, brow, sl, r, xa, xb, H, W):
-    """Blurred row r, columns [xa, xb], into row ``sl`` of ``brow`` (branch-free: vectorises)."""
-    for x in range(xa, xb + 1):
-        brow[sl, x] = _blur_at(img, r, x, H, W)
+    """Blurred row r, columns [xa, xb], into row ``sl`` of ``brow``.
+
+    The interior loop has no edge clamps and no branches, so it vectorises; the (at most two)
+    edge columns go through :func:`_blur_at`.
+    """
+    rm = r - 1 if r > 0 else 0
+    rp = r + 1 if r < H - 1 else H - 1
+    a = img[rm]
+    b = img[r]
+    c = img[rp]
+    lo = max(xa, 1)
+    hi = min(xb, W - 2)
+    for x in range(lo, hi + 1):
+        brow[sl, x] = (np.int32(a[x - 1]) + 2 * np.int32(a[x]) + np.int32(a[x + 1])
+                       + 2 * (np.int32(b[x - 1]) + 2 * np.int32(b[x]) + np.int32(b[x + 1]))
+                       + np.int32(c[x - 1]) + 2 * np.int32(c[x]) + np.int32(c[x + 1]))
+    if xa < lo:
+        brow[sl, xa] = _blur_at(img, r, xa, H, W)
+    if xb > hi:
+        brow[sl, xb] = _blur_at(img, r, xb, H, W)
 
 
 @njit(cache=True)
