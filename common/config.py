@@ -113,6 +113,8 @@ class TrackerSection:
     calibration: str = ""
     rate_hz: float = 30.0
     id: str = "arm"
+    #: frames of the empty scene (a track-arm source); empty: learn from the first frames
+    background: str = ""
 
 
 @dataclass(frozen=True)

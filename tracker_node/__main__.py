@@ -210,11 +210,12 @@ def _run(args) -> int:
 
     check_shoulder_in_view(arm, cam)
     bg = None
-    if args.background:
-        frames = list(itertools.islice(open_frames(args.background, cam=cam_id,
+    background = args.background or getattr(sec, "background", "")
+    if background:
+        frames = list(itertools.islice(open_frames(background, cam=cam_id,
                                                    background=True), 60))
         if len(frames) < 2:
-            raise InputError(f"--background {args.background}: fewer than 2 frames")
+            raise InputError(f"--background {background}: fewer than 2 frames")
         if frames[0].shape[:2] != (cam.height, cam.width):
             raise InputError(f"--background frames are {frames[0].shape[1]}x{frames[0].shape[0]},"
                              f" camera {cam_id!r} is {cam.width}x{cam.height}")
