@@ -716,6 +716,24 @@ def coverage_fraction(uv_px: np.ndarray, width: int, height: int, grid=(8, 6)) -
     return len(set(zip(gx.tolist(), gy.tolist()))) / (grid[0] * grid[1])
 
 
+class _Progress:
+    """least_squares callback: a progress line at most every 2 s (cost as RMS px)."""
+
+    def __init__(self, say, what: str, n_obs: int):
+        self.say, self.what, self.n = say, what, max(n_obs, 1)
+        self.t0 = self.last = time.perf_counter()
+        self.it = 0
+
+    def __call__(self, intermediate_result):
+        self.it += 1
+        now = time.perf_counter()
+        if now - self.last >= 2.0:
+            self.last = now
+            rms = math.sqrt(2 * float(intermediate_result.cost) / self.n)
+            self.say(f"wand: {self.what} iteration {self.it}, ~{rms:.3f} px, "
+                     f"{now - self.t0:.0f} s")
+
+
 @dataclass
 class InitialPoses:
     """Result of :func:`initial_poses` (all arrays over the C cameras and F frames).
@@ -1020,7 +1038,8 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
     t0 = time.perf_counter()
     sol = least_squares(_residuals, p0, jac=_BlockJacobian(prob, len(frames)),
                         args=(prob, rv0, tv0), loss="huber", f_scale=1.0, method="trf",
-                        x_scale="jac", max_nfev=40, xtol=1e-8, ftol=1e-7)
+                        x_scale="jac", max_nfev=40, xtol=1e-8, ftol=1e-7,
+                        callback=_Progress(say, "pass 1", len(cam)))
     rv, tv, _, mid, d = _unpack(prob, sol.x, rv0, tv0)
     # end order by consensus of all cameras: swap where the other order reprojects better
     X = _ends(mid, d, prob.rod)
@@ -1054,7 +1073,8 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
     t0 = time.perf_counter()
     sol2 = least_squares(_residuals, p1, jac=_BlockJacobian(prob2, len(frames)),
                          args=(prob2, rv, tv), loss="linear", method="trf", x_scale="jac",
-                         max_nfev=40, xtol=1e-10, ftol=1e-9)
+                         max_nfev=40, xtol=1e-10, ftol=1e-9,
+                         callback=_Progress(say, "pass 2", int(keep_obs.sum())))
     rv, tv, intr, mid, d = _unpack(prob2, sol2.x, rv, tv)
     err2 = np.linalg.norm(sol2.fun.reshape(-1, 2), axis=1)
     log.debug("BA pass 2: %s nfev=%d cost=%.6g", sol2.message, sol2.nfev, sol2.cost)
