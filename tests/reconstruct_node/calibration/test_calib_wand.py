@@ -249,3 +249,17 @@ def test_minimal_8point_sample_is_exact():
     E = W.essential_8point(X[:, :2] / X[:, 2:], X2[:, :2] / X2[:, 2:])
     Et = W.skew(t / np.linalg.norm(t)) @ R
     assert min(np.abs(E - Et).max(), np.abs(E + Et).max()) < 1e-8
+
+
+def test_bench_rows_have_the_registry_schema():
+    from reconstruct_node.calibration.bench import run
+
+    rows = run(quick=True)
+    impls = {r["impl"] for r in rows}
+    assert {"lumocap (BA, rod)", "opencv USAC_MAGSAC", "thesis alternation x10"} <= impls
+    for r in rows:
+        assert r["bench"] == "calibrate" and r["ms"] > 0 and r["baseline_impl"] == "opencv USAC_MAGSAC"
+    ours = next(r for r in rows if r["impl"] == "lumocap (BA, rod)")
+    usac = next(r for r in rows if r["impl"] == "opencv USAC_MAGSAC")
+    assert ours["centre_err_max_mm"] < usac["centre_err_max_mm"]
+    assert ours["rod_std_mm"] <= 1.1 * ours["rod_std_floor_mm"]
