@@ -289,6 +289,11 @@ class Grouper:
             return X
         e = self.reprojection_px(xy[:, rows], X[rows])
         e = np.where(mask[:, rows], e, np.nan)
+        # only a ray already off by half the threshold can be off by all of it once left out
+        keep = np.nanmax(e, axis=0) > 0.5 * self.rules.outlier_px
+        if not keep.any():
+            return X
+        rows, e = rows[keep], e[:, keep]
         worst = np.nanargmax(np.nan_to_num(e, nan=-1), axis=0)
         emax = e[worst, np.arange(len(rows))]
         # leave the worst ray out and see how far it is from the others' point

@@ -77,7 +77,8 @@ class LabelRules:
     std_floor_m: float = 0.01
     min_samples: int = 10
     swap_factor: float = 4.0
-    swap_frames: int = 5
+    swap_frames: int = 3  # consecutive tests (one every swap_every frames)
+    swap_every: int = 2
     init_max_cost: float = 6.0  # mean squared z-score of the anatomical fit
     template_sigma_m: float = 0.06
     init_every: int = 30  # live: frames between two initial-labelling attempts
@@ -349,9 +350,10 @@ class Labeller:
                 lab[new[i]] = L
                 st.events.append({"frame": int(t), "event": "label", "label": MARKERS[L],
                                   "thread": int(tids[new[i]]), "cost": float(c)})
-        # left/right swaps
+        # left/right swaps (tested every swap_every frames)
         pos = {int(L): p for p, L in enumerate(lab.tolist()) if L >= 0}
-        for k, (a, b) in enumerate(LR_PAIRS):
+        pairs = LR_PAIRS if t % r.swap_every == 0 else ()
+        for k, (a, b) in enumerate(pairs):
             if a not in pos or b not in pos:
                 self._swap_run[k] = 0
                 continue

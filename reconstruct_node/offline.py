@@ -31,7 +31,7 @@ def rays_of(cam, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Normalized undistorted coordinates (N, 2) and world unit rays (N, 3) of pixels."""
     uv = np.asarray(uv_px, float).reshape(-1, 2)
     # Gauss-Newton converges to machine precision in a few steps for lens distortion
-    xy = cam.undistort(uv, iterations=8)
+    xy = cam.undistort(uv, iterations=5)
     d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ cam.R
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return xy, d
