@@ -83,6 +83,12 @@ class Settings:
         for k, v in over.items():
             if v is not None:
                 setattr(self, k, v)
+        if self.mask and self.cfg is not None and not args.mask:
+            from pathlib import Path
+
+            m = Path(self.mask)
+            if not m.is_absolute():  # a config's relative mask path is relative to the config
+                self.mask = str(Path(args.config).resolve().parent / m)
         trig = self.cfg.trigger if self.cfg is not None else None
         self.trigger = trig if (trig is not None and trig.enabled and not args.no_trigger) else None
 

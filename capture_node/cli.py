@@ -12,6 +12,7 @@ import argparse
 import re
 import sys
 import time
+from pathlib import Path
 
 from common.cli import add_json_option
 from common.errors import InputError
@@ -69,6 +70,8 @@ def run_detect(args) -> dict:
     estimator = args.estimator or (cam.estimator if cam else "gauss")
     max_dots = args.max_dots or (cam.max_dots if cam else 256)
     mask_path = args.mask or (cam.mask if cam and cam.mask else None)
+    if mask_path and not args.mask and not Path(mask_path).is_absolute():
+        mask_path = str(Path(args.config).resolve().parent / mask_path)
     frames_mode = args.frames or "off"
     topic = f"dots/{args.camera}"
     # continue an existing stream
