@@ -1137,6 +1137,11 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
         "seconds": time.perf_counter() - t_start,
     }
     _check_absurd(out_cams, quality, rod_length_m)
+    if quality["reprojection_rms_px"] > 1.0 or quality["rod_std_m"] > 0.01 * rod_length_m:
+        warnings.append(
+            f"the calibration fits poorly (reprojection {quality['reprojection_rms_px']:.2f} px rms, "
+            f"rod std {quality['rod_std_m'] / rod_length_m:.1%} of its length): the intrinsics are "
+            f"probably off — recalibrate them or use --refine-intrinsics")
     say(f"wand: done in {quality['seconds']:.1f} s: rod {fig['rod_mean_m'] * 1e3:.2f} ± "
         f"{fig['rod_std_m'] * 1e3:.2f} mm, ray residual {fig['ray_residual_rms_m'] * 1e3:.3f} mm")
     pair_list = [{"cameras": [ids[i], ids[j]], "common_frames": pr["n"],
@@ -1179,6 +1184,11 @@ def _check_absurd(cams: list[Camera], q: dict, rod: float) -> None:
         raise CalibrationRefused(
             f"refusing the calibration: the reconstructed rod is {q['rod_mean_m'] * 1e3:.1f} mm "
             f"long for {rod * 1e3:.1f} mm given ({err:.1%} off, limit {MAX_ROD_ERROR:.0%})")
+    if not q["rod_std_m"] <= MAX_ROD_ERROR * rod:
+        raise CalibrationRefused(
+            f"refusing the calibration: the reconstructed rod length varies by "
+            f"{q['rod_std_m'] * 1e3:.1f} mm (std) for a {rod * 1e3:.1f} mm rod (limit "
+            f"{MAX_ROD_ERROR:.0%}); check the intrinsics (or use --refine-intrinsics) and the recording")
     if not q["reprojection_rms_px"] < 5.0:
         raise CalibrationRefused(
             f"refusing the calibration: reprojection RMS {q['reprojection_rms_px']:.2f} px "

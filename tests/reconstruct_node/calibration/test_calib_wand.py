@@ -263,3 +263,16 @@ def test_bench_rows_have_the_registry_schema():
     usac = next(r for r in rows if r["impl"] == "opencv USAC_MAGSAC")
     assert ours["centre_err_max_mm"] < usac["centre_err_max_mm"]
     assert ours["rod_std_mm"] <= 1.1 * ours["rod_std_floor_mm"]
+
+
+@pytest.mark.parametrize("factor, refused", [(1.3, False), (1.6, True)])
+def test_wrong_intrinsics_warn_or_are_refused(factor, refused):
+    rig = S.default_rig()
+    uv = S.observe(rig, S.wand_motion(600), 0.1)
+    bad = [Camera(c.id, 640, 480, c.fx * factor, c.fy * factor, c.cx, c.cy) for c in rig]
+    if refused:
+        with pytest.raises(W.CalibrationRefused, match="refusing the calibration"):
+            W.calibrate_wand(bad, uv, 1.5)
+    else:
+        res = W.calibrate_wand(bad, uv, 1.5)
+        assert any("intrinsics are probably off" in w for w in res.warnings)
