@@ -256,7 +256,7 @@ class Scene:
     map_y: np.ndarray
     noise_bank: np.ndarray  # (K, H, W, 3) float32
     noise: float
-    loose: bool = False
+    loose: float = 0.0  # loose-clothing amplitude (True = 1)
     shadows: bool = True
     light_drift: float = 0.0  # relative gain change per second
     person_bg: np.ndarray | None = None  # background with torso and head
@@ -272,7 +272,7 @@ def _smooth_noise(rng, h, w, scales=(3, 9, 27, 81)):
     return out / len(scales)
 
 
-def make_scene(arm: ArmModel, cam: Camera, *, noise: float = 2.0, loose: bool = False,
+def make_scene(arm: ArmModel, cam: Camera, *, noise: float = 2.0, loose: float = 0.0,
                shadows: bool = True, light_drift: float = 0.0, rng=None) -> Scene:
     """Build the textured wall-and-table background and the distortion warp of a camera."""
     rng = np.random.default_rng(rng)
@@ -314,7 +314,7 @@ def make_scene(arm: ArmModel, cam: Camera, *, noise: float = 2.0, loose: bool = 
                  person, torso_mask)
 
 
-def _arm_parts(arm: ArmModel, theta, t_s: float, loose: bool):
+def _arm_parts(arm: ArmModel, theta, t_s: float, loose: float):
     """Sphere chains (centres, radii) of the sleeve and skin parts, and the hand plate corners."""
     J, _ = forward_kinematics(arm, theta)
     S, E, W, H = J
@@ -324,11 +324,14 @@ def _arm_parts(arm: ArmModel, theta, t_s: float, loose: bool):
     pf, _ = _limb(E, W, 0, 0)
     sf = np.linalg.norm(pf - E, axis=1)
     rf = _cone_radii_at(arm, "fore", sf)
-    if loose:
-        # a loose sleeve: billowing upper arm and a sleeve rolled half way down the forearm
-        ru = ru + 0.012 * (1 + np.sin(2 * np.pi * 0.8 * t_s + su * 20)) * 0.5 + 0.006
+    k = float(loose)
+    if k > 0:
+        # a loose sleeve: billowing upper arm (+0.6..1.8 cm at k = 1) and a sleeve rolled
+        # half way down the forearm (+0.5..1.5 cm)
+        ru = ru + k * (0.012 * (1 + np.sin(2 * np.pi * 0.8 * t_s + su * 20)) * 0.5 + 0.006)
         sleeve_f = sf < 0.5 * arm.L_fore_m
-        rf_sleeve = rf[sleeve_f] + 0.010 * (1 + 0.5 * np.sin(2 * np.pi * 0.6 * t_s + sf[sleeve_f] * 25))
+        rf_sleeve = rf[sleeve_f] + k * 0.010 * (1 + 0.5 * np.sin(2 * np.pi * 0.6 * t_s
+                                                                 + sf[sleeve_f] * 25))
         sleeve = (np.concatenate([pu, pf[sleeve_f]]), np.concatenate([ru, rf_sleeve]))
     else:
         sleeve = (pu, ru)
@@ -466,7 +469,7 @@ def other_arm_joints(arm: ArmModel, t_s: float, theta_right=None, t0: float = 1.
 # --------------------------------------------------------------------------
 def write_arm_session(out_dir, *, seconds: float = 10.0, trajectory: str = "rectangle",
                       rate_hz: float = 30.0, width: int = 640, height: int = 480,
-                      noise: float = 2.0, loose: bool = False, shadows: bool = True,
+                      noise: float = 2.0, loose: float = 0.0, shadows: bool = True,
                       light_drift: float = 0.01, arm: ArmModel | None = None,
                       rng=None, progress: bool = False) -> dict:
     """Render a simulated arm-camera session (layout in the module docstring).
@@ -483,8 +486,9 @@ def write_arm_session(out_dir, *, seconds: float = 10.0, trajectory: str = "rect
         Image size; the focal length scales with the width (same field of view).
     noise : float
         Per-pixel Gaussian noise, DN (BGR).
-    loose : bool
-        Loose-clothing deformation of the sleeve.
+    loose : float or bool
+        Loose-clothing deformation of the sleeve: its amplitude, 1 (True) = a sleeve
+        billowing by 0.6-1.8 cm and rolled half way down the forearm (+0.5-1.5 cm).
     shadows : bool
         Cast shadows of the arm on the table.
     light_drift : float

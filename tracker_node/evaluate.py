@@ -59,8 +59,8 @@ def run_sequence(session: Path, cfg: TrackerConfig | None = None, length_error_m
 
 def evaluate(traj: str, seconds: float, width: int, height: int, out: Path, img: Path | None,
              cfg: TrackerConfig | None = None, tag: str = "", rate_hz: float = 30.0,
-             loose: bool = False, length_error_m: float = 0.0) -> dict:
-    session = out / f"{traj}-{width}-{rate_hz:g}{'-loose' if loose else ''}"
+             loose: float = 0.0, length_error_m: float = 0.0) -> dict:
+    session = out / f"{traj}-{width}-{rate_hz:g}{f'-loose{float(loose):g}' if loose else ''}"
     if not (session / "ground_truth" / "arm.csv").exists():
         write_arm_session(session, seconds=seconds, trajectory=traj, width=width, height=height,
                           rate_hz=rate_hz, loose=loose, rng=7)
@@ -160,7 +160,8 @@ def main(argv=None) -> int:
         print(f"evaluate: {traj} ({secs} s, {w}x{h})", file=sys.stderr, flush=True)
         rows.append(evaluate(traj, secs, w, h, out, img))
         if traj == "rectangle":
-            rows.append(evaluate(traj, secs, w, h, out, img, tag="-loose", loose=True))
+            rows.append(evaluate(traj, secs, w, h, out, img, tag="-loose", loose=1.0))
+            rows.append(evaluate(traj, secs, w, h, out, img, tag="-loose0.5", loose=0.5))
         if traj in ("rectangle", "reach"):
             # beyond the thesis: the supplied lengths 2 cm too long, without and with the
             # online refinement of the upper-arm and forearm lengths
