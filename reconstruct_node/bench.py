@@ -32,7 +32,7 @@ from common.bench import with_speedup
 from .evaluate import evaluate
 from .offline import rays_of, reconstruct_frames
 from .simdots import project_dots
-from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error
+from .triangulate import refine_nview, triangulate_nview, two_ray_error
 
 
 def naive_frame(cameras, uv_list, match_error_m: float = 0.007) -> np.ndarray:

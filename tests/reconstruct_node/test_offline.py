@@ -8,10 +8,10 @@ import pytest
 
 from common.camera import Camera
 from common.conventions import MARKERS
-from reconstruct_node.correspond import Grouper, MatchRules, SegmentTable
+from reconstruct_node.correspond import Grouper
 from reconstruct_node.evaluate import evaluate
 from reconstruct_node.label import LR_PAIRS, Labeller, LabelRules, LabelState, anatomy_labels
-from reconstruct_node.offline import rays_of, reconstruct_frames
+from reconstruct_node.offline import reconstruct_frames
 from reconstruct_node.segments import SegmentRules, SegmentTracker, match_dots
 from reconstruct_node.simdots import project_dots, ring_rig, synthetic_walk
 from reconstruct_node.triangulate import refine_nview, triangulate_nview, two_ray_error
