@@ -51,16 +51,40 @@ def test_node_core_without_sockets(world):
 
 
 @pytest.mark.timeout(90)
-def test_node_process(world, tmp_path, endpoint, spawn_cli):
+@pytest.mark.parametrize("how", ["flags", "config"])
+def test_node_process(world, tmp_path, endpoint, spawn_cli, how):
     arm, cam, bg, fg = world
     save_arm(arm, tmp_path / "arm.toml")
     save_calibration(Calibration([cam], "table"), tmp_path / "cal.toml")
     ep_frames, ep_pub, ep_ctl = endpoint(), endpoint(), endpoint()
     pub = Publisher(ep_frames)
-    proc = spawn_cli("--frames", ep_frames, "--camera", "arm", "--publish", ep_pub,
-                     "--control", ep_ctl, "--arm", tmp_path / "arm.toml",
-                     "--calibration", tmp_path / "cal.toml", "--id", "right",
-                     "--learn-frames", "4", module="tracker_node")
+    if how == "flags":
+        args = ["--frames", ep_frames, "--camera", "arm", "--publish", ep_pub,
+                "--control", ep_ctl, "--arm", tmp_path / "arm.toml",
+                "--calibration", tmp_path / "cal.toml", "--id", "right"]
+    else:  # everything from the studio config's [[camera]] and [tracker]
+        (tmp_path / "studio.toml").write_text(f"""
+[studio]
+name = "armtest"
+
+[[camera]]
+id = "arm"
+source = "sim:default"
+publish = "{ep_frames}"
+width = {W}
+height = {H}
+frames = "ycrcb8"
+
+[tracker]
+publish = "{ep_pub}"
+control = "{ep_ctl}"
+camera = "arm"
+arm = "{tmp_path / 'arm.toml'}"
+calibration = "{tmp_path / 'cal.toml'}"
+id = "right"
+""")
+        args = ["--config", tmp_path / "studio.toml"]
+    proc = spawn_cli(*args, "--learn-frames", "4", module="tracker_node")
     sub = Subscriber([ep_pub], ["arm/", "status/"])
     try:
         arms, status = [], []
