@@ -25,7 +25,7 @@ from typing import Iterator
 import numpy as np
 
 from common.errors import InputError
-from common.messages import MessageError, decode
+from common.messages import MessageError
 
 CSV_HEADER = ["frame", "t_s", "theta1", "theta2", "theta3", "theta4", "hand_x", "hand_y",
               "hand_z", "state"]

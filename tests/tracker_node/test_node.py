@@ -1,7 +1,6 @@
 """tracker-node as a process: frame/ in, arm/ and status/tracker out, the init control message."""
 import time
 
-import msgpack
 import numpy as np
 import pytest
 
