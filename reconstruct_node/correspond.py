@@ -30,6 +30,16 @@ kept here as a union of segment sets).  Frame by frame (:meth:`Grouper.step`):
    reprojection error, and reported with their residual (RMS ray distance,
    metres) and camera support bitmask.
 
+Extensions beyond the thesis (each can be switched off in :class:`MatchRules`):
+lone dots of three cameras whose rays meet within ``attach_m`` form a point in
+one frame (``triple``; for markers so fast that their segments last a frame);
+lone dots are attached to a thread's predicted position (``predict_m``); a
+recently joined ray that makes a point jump farther than ``jump_m`` from its
+thread's prediction is expelled; a two-view candidate whose ray another
+candidate explains is freed (a Fig. B.4 ghost); duplicates of one marker
+from disjoint camera sets are merged; a ray off by more than ``outlier_px``
+(and 5 times the others) is left out of that frame's estimate.
+
 Letters: C cameras, P points reconstructed in a frame.
 """
 from __future__ import annotations
