@@ -637,6 +637,60 @@ def _fix_order(xy: np.ndarray, uv: np.ndarray, Rs, ts, seen) -> int:
     return swaps
 
 
+def _final_order(cams: list[Camera], uv: np.ndarray, seen: np.ndarray, f_px: float) -> tuple[int, int]:
+    """End order of the frames in ``seen`` (C, F) under final cameras; uv (C, F, 2, 2) in place.
+
+    Epipolar against the anchor camera first, then, in frames seen by >= 3
+    cameras, by the consensus of all (swap where the other order reprojects
+    better).  Two-camera frames whose two orders both fit within 3 px (rod in
+    an epipolar plane) cannot be decided: their second camera is set to NaN.
+    Returns (swaps, frames dropped).
+    """
+    C, F = seen.shape
+    if not seen.any():
+        return 0, 0
+    xy = _undistort_all(cams, np.where(seen[..., None, None], uv, np.nan))
+    Rs = np.stack([c.R for c in cams])
+    ts = np.stack([c.tvec for c in cams])
+    swaps = _fix_order(xy, uv, Rs, ts, seen)
+    multi = seen.sum(0) >= 3
+    for _ in range(2):
+        sub = np.where((seen & multi[None])[..., None, None], uv, np.nan)
+        X = _triangulate_centred(cams, sub.reshape(C, F * 2, 2)).reshape(F, 2, 3)
+        n = 0
+        for c, cam in enumerate(cams):
+            m = seen[c] & multi & np.isfinite(X).all(axis=(1, 2))
+            if not m.any():
+                continue
+            p0, p1 = cam.project(X[m, 0]), cam.project(X[m, 1])
+            o = uv[c, m]
+            keep = ((p0 - o[:, 0]) ** 2).sum(1) + ((p1 - o[:, 1]) ** 2).sum(1)
+            swp = ((p0 - o[:, 1]) ** 2).sum(1) + ((p1 - o[:, 0]) ** 2).sum(1)
+            idx = np.flatnonzero(m)[swp < keep]
+            uv[c, idx] = uv[c, idx, ::-1]
+            n += len(idx)
+        swaps += n
+        if n == 0:
+            break
+    # two-camera frames: decided by the epipolar test above unless both orders fit
+    dropped = 0
+    two = np.flatnonzero(seen.sum(0) == 2)
+    if len(two):
+        thr2 = 2 * (3.0 / f_px) ** 2
+        xy = _undistort_all(cams, np.where(seen[..., None, None], uv, np.nan))
+        for f in two:
+            a, b = np.flatnonzero(seen[:, f])
+            R = Rs[b] @ Rs[a].T
+            E = skew(ts[b] - R @ ts[a]) @ R
+            A, B = xy[a, f], xy[b, f]
+            keep = (sampson_distance(E, A, B) ** 2).sum()
+            swp = (sampson_distance(E, A, B[::-1]) ** 2).sum()
+            if keep < thr2 and swp < thr2:
+                uv[b, f] = np.nan
+                dropped += 1
+    return swaps, dropped
+
+
 def _triangulate_frames(Rs, ts, xy, seen):
     """Least-squares ray intersection of both ends in every frame: (F, 2, 3), NaN if < 2 cams.
 
@@ -1086,6 +1140,16 @@ def calibrate_wand(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float
         out_cams.append(Camera(cam0.id, cam0.width, cam0.height, float(I[0]), float(I[1]),
                                float(I[2]), float(I[3]), I[4:9].copy(), rv[c].copy(), tv[c].copy()))
     ends = _ends(mid, d, prob.rod)
+
+    # -- end order of the frames left out of the adjustment -----------------
+    if len(frames) < len(frames_all):
+        rest = np.zeros(F, bool)
+        rest[np.setdiff1d(frames_all, frames)] = True
+        s2, dropped = _final_order(out_cams, uv, seen & rest[None], f_mean)
+        swaps += s2
+        if dropped:
+            say(f"wand: {dropped} two-camera frames outside the adjustment have an ambiguous end "
+                f"order (rod in an epipolar plane) and are left out of the figures")
 
     # -- figures -----------------------------------------------------------
     uv_fig = uv.copy()

@@ -9,13 +9,16 @@ from reconstruct_node.calibration import synthetic as S
 from reconstruct_node.calibration import wand as W
 
 
-def _run(rig, ends, noise=0.1, seed=2, uv=None, **kw):
+def _run(rig, ends, noise=0.1, seed=2, uv=None, true_uv=None, **kw):
     if uv is None:
         uv = S.observe(rig, ends, noise, np.random.default_rng(seed))
-    uv = S.shuffle_ends(uv)
+    shuffled = S.shuffle_ends(uv)
     kw.setdefault("max_frames", 700)
-    res = W.calibrate_wand(S.intrinsics_only(rig), uv, 1.5, **kw)
-    floor = W.wand_figures(rig, res.uv_px, 1.5)
+    res = W.calibrate_wand(S.intrinsics_only(rig), shuffled, 1.5, **kw)
+    # the noise floor from the observations in their TRUE order (so that wrongly ordered ends
+    # in res.uv_px cannot hide in both figures); frames res dropped as undecidable are dropped too
+    truth_uv = np.where(np.isfinite(res.uv_px), uv if true_uv is None else true_uv, np.nan)
+    floor = W.wand_figures(rig, truth_uv, 1.5)
     al = S.align_similarity(res.cameras, rig)
     dc, da = S.pose_errors(al, rig)
     return res, floor, dc, da
@@ -109,7 +112,8 @@ def test_spurious_third_dot_and_dropped_frames():
             frames.append(d[rng.permutation(len(d))])
         dots.append(frames)
     obs = W.wand_observations(dots)
-    res, floor, dc, da = _run(rig, ends, uv=obs)
+    true_uv = np.where(np.isfinite(obs), uv, np.nan)  # the same two dots, in their true order
+    res, floor, dc, da = _run(rig, ends, uv=obs, true_uv=true_uv)
     assert res.quality["rod_std_m"] <= 1.1 * floor["rod_std_m"]
     assert dc.max() < 2e-3 and da.max() < 0.02
 
