@@ -374,12 +374,14 @@ def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, a, scr, H, W):
     if estimator == EST_PARABOLOID:
         dx, dy = _paraboloid(f)
     else:
-        for j in range(3):
-            for i in range(3):
-                f[j, i] = math.log(f[j, i] if f[j, i] > LOG_FLOOR else LOG_FLOOR)
         if estimator == EST_GAUSS2D:
+            for j in range(3):
+                for i in range(3):
+                    f[j, i] = math.log(f[j, i] if f[j, i] > LOG_FLOOR else LOG_FLOOR)
             dx, dy = _paraboloid(f)
-        else:
+        else:  # only the centre row and column are used: 5 logarithms
+            for j, i in ((1, 0), (1, 1), (1, 2), (0, 1), (2, 1)):
+                f[j, i] = math.log(f[j, i] if f[j, i] > LOG_FLOOR else LOG_FLOOR)
             dx = _logpar(f[1, 0], f[1, 1], f[1, 2])
             dy = _logpar(f[0, 1], f[1, 1], f[2, 1])
     dx = _clampoff(dx)
@@ -526,6 +528,34 @@ def _scan_row(row, words, y, use_words, rt, KW, runs, slot, W):
 
 
 @njit(cache=True)
+def _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width, max_elong,
+            read_var, gain, f, a3, scr, H, W):
+    """Shape test and subpixel refinement of the pending maxima (rows y, x, v16, n, my, mx)."""
+    K = out.shape[0]
+    for i in range(npend):
+        y = int(pend[i, 0])
+        x = int(pend[i, 1])
+        v16 = pend[i, 2]
+        n = int(pend[i, 3])
+        bgc = _bg_at(bg, y, x)
+        peak = v16 / 16.0 - bgc
+        if not _shape_ok(img, y, x, bgc * 16.0, peak * 16.0, max_width, max_elong, H, W):
+            n_rej += 1
+            continue
+        if n <= PLATEAU_REFINE_MAX:
+            u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, f, a3, scr, H, W)
+        else:
+            u, v = pend[i, 5], pend[i, 4]
+        if n_found < K:
+            out[n_found, 0] = u
+            out[n_found, 1] = v
+            out[n_found, 2] = peak
+            out[n_found, 3] = y * W + x
+        n_found += 1
+    return n_found, n_rej
+
+
+@njit(cache=True)
 def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     """Detect dots in one frame (one fused pass, rolling row buffers).
 
@@ -568,6 +598,8 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     stack = np.empty((MAX_PLATEAU, 2), np.int32)
     f = np.empty((3, 3))
     a3 = np.empty((3, 3))
+    pend = np.empty((max(K, 64), 6))
+    npend = 0
     scr = np.empty((6, 2 * MARGINAL_RADIUS + 2))
     n_found = 0
     n_rej = 0
@@ -634,23 +666,33 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                 m = max(m, brow[1, x])
             if m <= thr16min:
                 continue
-            _B_span(img, brow, 0, y - 1, xa - 1, xb + 1, H, W)
-            _B_span(img, brow, 2, y + 1, xa - 1, xb + 1, H, W)
             for x in range(xa, xb + 1):
                 v16 = brow[1, x]
                 if v16 <= thr16min or not v16 / 16.0 - _bg_at(bg, y, x) > thr:
                     continue
                 if not (v16 >= brow[1, x - 1] and v16 >= brow[1, x + 1]):
                     continue
-                greater = False
+                # the other rows on demand, vertical neighbours first: on a spot's flank the
+                # neighbour towards the centre is greater, so most rows stop after one blur
                 tie = v16 == brow[1, x - 1] or v16 == brow[1, x + 1]
-                for dx in range(-1, 2):
-                    a = brow[0, x + dx]
-                    b = brow[2, x + dx]
-                    if a > v16 or b > v16:
+                greater = False
+                for k2 in range(6):
+                    if k2 == 0:
+                        b = _blur_at(img, y - 1, x, H, W)
+                    elif k2 == 1:
+                        b = _blur_at(img, y + 1, x, H, W)
+                    elif k2 == 2:
+                        b = _blur_at(img, y - 1, x - 1, H, W)
+                    elif k2 == 3:
+                        b = _blur_at(img, y - 1, x + 1, H, W)
+                    elif k2 == 4:
+                        b = _blur_at(img, y + 1, x - 1, H, W)
+                    else:
+                        b = _blur_at(img, y + 1, x + 1, H, W)
+                    if b > v16:
                         greater = True
                         break
-                    if a == v16 or b == v16:
+                    if b == v16:
                         tie = True
                 if greater:
                     continue
@@ -672,22 +714,22 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                     mx = float(x)
                 if use_mask and mask[y, x] == 0:
                     continue
-                bgc = _bg_at(bg, y, x)
-                peak = v16 / 16.0 - bgc
-                if not _shape_ok(img, y, x, bgc * 16.0, peak * 16.0, max_width, max_elong, H, W):
-                    n_rej += 1
-                    continue
-                if n <= PLATEAU_REFINE_MAX:
-                    u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, f, a3, scr,
-                                   H, W)
-                else:
-                    u, v = mx, my
-                if n_found < K:
-                    out[n_found, 0] = u
-                    out[n_found, 1] = v
-                    out[n_found, 2] = peak
-                    out[n_found, 3] = y * W + x
-                n_found += 1
+                # finish the dot after the scan (the frame is then in the L2 cache: the shape
+                # walks and the fit reach rows the scan has not read yet)
+                if npend == pend.shape[0]:
+                    n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej,
+                                             estimator, max_width, max_elong, read_var, gain,
+                                             f, a3, scr, H, W)
+                    npend = 0
+                pend[npend, 0] = y
+                pend[npend, 1] = x
+                pend[npend, 2] = v16
+                pend[npend, 3] = n
+                pend[npend, 4] = my
+                pend[npend, 5] = mx
+                npend += 1
+    n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width,
+                             max_elong, read_var, gain, f, a3, scr, H, W)
     return n_found, n_rej, vid
 
 
