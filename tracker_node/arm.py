@@ -397,6 +397,28 @@ def arm_contour(arm: ArmModel, cam: Camera, theta_rad, exact_width: bool = True)
     return Contour(px.reshape(5, 2, 2), dpx.reshape(5, 2, 2, 4), J, jpx, z)
 
 
+def contour_ends(arm: ArmModel, cam: Camera, theta_rad, exact_width: bool = True):
+    """Boundary end points (5, 2, 2) and ∂/∂θ (5, 2, 2, 4) by the numba kernel.
+
+    The same numbers as :func:`arm_contour` (the numpy reference, pinned in the
+    tests), without the Python overhead; raises ValueError behind the camera.
+    """
+    from . import _kernels
+
+    ends = np.empty((5, 2, 2))
+    d_ends = np.empty((5, 2, 2, 4))
+    radii = np.array([arm.r_upper_top_m, arm.r_upper_bottom_m, arm.r_fore_top_m,
+                      arm.r_fore_bottom_m, 0.5 * arm.hand_width_m])
+    ok = _kernels.arm_contour(np.asarray(theta_rad, float).reshape(4),
+                              np.array([arm.L_upper_m, arm.L_fore_m, arm.L_hand_m]), radii,
+                              float(arm.cone_gap_m), arm.shoulder_m, cam.R, cam.tvec,
+                              np.array([cam.fx, cam.fy]), np.array([cam.cx, cam.cy]), cam.dist,
+                              bool(exact_width), ends, d_ends)
+    if not ok:
+        raise ValueError("arm behind the camera")
+    return ends, d_ends
+
+
 # --------------------------------------------------------------------------
 # sample layout (implicit measurements, §2.2.3)
 # --------------------------------------------------------------------------
@@ -416,12 +438,17 @@ def sample_points(contour: Contour, along=ALONG, across_px=ACROSS_PX):
     offset_px : (S,) ndarray
         Signed distance of each sample from its boundary (+ outside the arm).
     """
+    return sample_points_ends(contour.ends_px, contour.d_ends, along, across_px)
+
+
+def sample_points_ends(ends_px, d_ends, along=ALONG, across_px=ACROSS_PX):
+    """:func:`sample_points` from boundary ends (5, 2, 2) and their derivatives (5, 2, 2, 4)."""
     along = np.asarray(along, float)
     across = np.asarray(across_px, float)
-    a = contour.ends_px[:, 0]  # (5, 2)
-    b = contour.ends_px[:, 1]
-    da = contour.d_ends[:, 0]  # (5, 2, 4)
-    db = contour.d_ends[:, 1]
+    a = ends_px[:, 0]  # (5, 2)
+    b = ends_px[:, 1]
+    da = d_ends[:, 0]  # (5, 2, 4)
+    db = d_ends[:, 1]
     e = b - a
     de = db - da
     ln = np.linalg.norm(e, axis=1)

@@ -38,7 +38,8 @@ import numpy as np
 
 from common.camera import Camera
 
-from .arm import ACROSS_PX, ALONG, ArmModel, arm_contour, check_shoulder_in_view, sample_points
+from .arm import (ACROSS_PX, ALONG, ArmModel, arm_contour, check_shoulder_in_view, contour_ends,
+                  sample_points_ends)
 from .ekf import constant_velocity, predict, update_implicit
 from .segment import BackgroundModel, Segmenter, bilinear_grad
 
@@ -199,8 +200,8 @@ class ArmTracker:
         """
         across = np.asarray(self.cfg.across_px, float) * scale
         arm = self.arm if x is None else self.arm_at(x)
-        c = arm_contour(arm, self.cam, theta)
-        uv, duv, off = sample_points(c, self.cfg.along, across)
+        ends, d_ends = self._contour(arm, theta)
+        uv, duv, off = sample_points_ends(ends, d_ends, self.cfg.along, across)
         self._uv = uv
         val, grad = bilinear_grad(sil, uv, self.cfg.impl)
         ok = np.isfinite(val)
@@ -213,11 +214,11 @@ class ArmTracker:
             for k in range(self.ns):
                 xs = x.copy()
                 xs[8 + k] += step
-                up = sample_points(arm_contour(self.arm_at(xs), self.cam, theta),
-                                   self.cfg.along, across)[0]
+                up = sample_points_ends(*self._contour(self.arm_at(xs), theta),
+                                        self.cfg.along, across)[0]
                 xs[8 + k] -= 2 * step
-                dn = sample_points(arm_contour(self.arm_at(xs), self.cam, theta),
-                                   self.cfg.along, across)[0]
+                dn = sample_points_ends(*self._contour(self.arm_at(xs), theta),
+                                        self.cfg.along, across)[0]
                 C[:, 8 + k] = np.einsum("sa,sa->s", grad, (up - dn) / (2 * step))
         C[~ok] = 0
         return h, C, ok
@@ -242,8 +243,15 @@ class ArmTracker:
         return self._coarse[scale]
 
     def _image_speed_px(self, x) -> float:
-        c = arm_contour(self.arm_at(x), self.cam, x[:4])
-        return float(np.abs(np.einsum("bekl,l->bek", c.d_ends, x[4:8])).max() * self.dt)
+        _, d_ends = self._contour(self.arm_at(x), x[:4])
+        return float(np.abs(np.einsum("bekl,l->bek", d_ends, x[4:8])).max() * self.dt)
+
+    def _contour(self, arm, theta):
+        """Boundary ends and derivatives: numba kernel, or the numpy reference."""
+        if self.cfg.impl == "numba":
+            return contour_ends(arm, self.cam, theta)
+        c = arm_contour(arm, self.cam, theta)
+        return c.ends_px, c.d_ends
 
     def _fit(self, sil, x):
         h, _, ok = self.measure(sil, x[:4], 1, x)

@@ -98,3 +98,16 @@ def test_toml_round_trip_and_errors(tmp_path):
             arm_from_dict(bad, "arm.toml")
     with pytest.raises(InputError, match="does not exist"):
         load_arm(tmp_path / "none.toml")
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_numba_contour_matches_numpy(exact):
+    from tracker_node.arm import contour_ends
+    cam = thesis_cam()
+    rng = np.random.default_rng(9)
+    for _ in range(5):
+        th = ARM.theta0_rad + rng.normal(0, 0.4, 4)
+        c = arm_contour(ARM, cam, th, exact)
+        e, d = contour_ends(ARM, cam, th, exact)
+        np.testing.assert_allclose(e, c.ends_px, atol=1e-9)
+        np.testing.assert_allclose(d, c.d_ends, atol=1e-9)
