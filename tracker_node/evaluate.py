@@ -162,6 +162,11 @@ def main(argv=None) -> int:
         if traj == "rectangle":
             rows.append(evaluate(traj, secs, w, h, out, img, tag="-loose", loose=1.0))
             rows.append(evaluate(traj, secs, w, h, out, img, tag="-loose0.5", loose=0.5))
+        if traj == "rectangle":
+            # the thesis's every-10th-frame run (3 Hz): Q must be set for the rate (the
+            # default q_accel is tuned for 30 Hz and a 1.5 Hz wave)
+            rows.append(evaluate(traj, 2 * secs, w, h, out, img, TrackerConfig(q_accel=1.0),
+                                 tag="-3Hz", rate_hz=3.0))
         if traj in ("rectangle", "reach"):
             # beyond the thesis: the supplied lengths 2 cm too long, without and with the
             # online refinement of the upper-arm and forearm lengths
