@@ -8,7 +8,6 @@ existing stream is continued, its ``seq`` going on).
 """
 from __future__ import annotations
 
-import argparse
 import re
 import sys
 import time
@@ -154,5 +153,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    argparse  # noqa: B018 (kept for `python -m capture_node.cli --help`)
     sys.exit(main())

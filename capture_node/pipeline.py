@@ -73,8 +73,11 @@ class CaptureState:
 def make_state(cam: str, width: int, height: int, *, threshold=None, estimator="gauss",
                mask=None, max_dots=256, background=None, frames="off", frame_decimate=1,
                seq=0, src=None) -> CaptureState:
-    det = Detector(width, height, threshold=threshold or None, estimator=estimator, mask=mask,
-                   max_dots=max_dots, background=background)
+    try:
+        det = Detector(width, height, threshold=threshold or None, estimator=estimator,
+                       mask=mask, max_dots=max_dots, background=background)
+    except ValueError as e:  # bad settings are bad user input (exit status 2)
+        raise InputError(f"camera {cam}: {e}") from None
     return CaptureState(cam=cam, src=src or f"capture-{cam}", width=width, height=height,
                         detector=det, frames=frames, frame_decimate=frame_decimate, seq=seq)
 
