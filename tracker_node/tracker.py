@@ -10,8 +10,12 @@ One call of :meth:`ArmTracker.step` per frame:
    ``h_i = I(p_i(θ)) − Φ(−δ_i / σ)`` (the blurred silhouette minus the
    expected blurred step at the sample's signed offset δ_i), and its exact
    Jacobian ``∂h_i/∂θ = ∇I(p_i) · ∂p_i/∂θ``;
-4. update the implicit EKF (:mod:`tracker_node.ekf`);
-5. judge the fit: ``fit = mean(h²)`` over samples inside the image.
+4. update the implicit EKF (:mod:`tracker_node.ekf`), twice (iterated), with
+   robust sample variances ``R_i = r·max(1, (h_i/c)²)`` (beyond the thesis:
+   samples far off their expected value see the torso, the other arm or an
+   occluder, not this arm's edge);
+5. judge the fit: the mean of the smallest 80 % of the posterior ``h²``
+   (to first order from the last linearisation), over samples inside the image.
 
 Track state (SPEC §3 ``state``): ``init`` until the fit has been good for
 ``GOOD_FRAMES`` frames after a (re-)initialisation, ``tracking``, and
@@ -19,8 +23,8 @@ Track state (SPEC §3 ``state``): ``init`` until the fit has been good for
 While lost, the output holds the last good estimate (SPEC §7); internally
 the filter keeps trying from its own estimate with the velocities zeroed,
 from the last good estimate and from the known start pose ``theta0_rad``
-(the thesis's keypress pose), coarse to fine; whichever fits best is kept, and the track is back once the fit
-is good again.  :meth:`ArmTracker.init` (the control message / CLI flag)
+(the thesis's keypress pose), coarse to fine; whichever fits best is kept,
+and the track is back once the fit is good again.  :meth:`ArmTracker.init` (the control message / CLI flag)
 restarts from the known pose.
 
 Multi-scale measurements (thesis §4.1): at scale 3 the samples lie 3× further
