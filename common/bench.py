@@ -17,6 +17,7 @@ from typing import Callable
 BENCHES = {
     "spine": "common.bench_spine",
     "detect": "capture_node.bench",
+    "calibrate": "reconstruct_node.calibration.bench",
     "reconstruct": "reconstruct_node.bench",
     "track": "tracker_node.bench",
     "synth": "synth_node.bench",

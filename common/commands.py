@@ -15,7 +15,7 @@ from .errors import InputError
 
 log = logging.getLogger(__name__)
 
-BENCH_CHOICES = ("spine", "detect", "reconstruct", "track", "synth", "all")
+BENCH_CHOICES = ("spine", "detect", "calibrate", "reconstruct", "track", "synth", "all")
 
 
 def register(sub) -> None:
