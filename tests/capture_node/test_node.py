@@ -303,3 +303,69 @@ def test_sim_source_wraps_simulator():
     frames = list(src)
     assert frames and frames[0].image.dtype == np.uint8
     assert frames[1].t_ns - frames[0].t_ns == pytest.approx(1e9 / src.rate_hz, abs=2)
+
+
+class FakeCapture:
+    """Stands in for cv2.VideoCapture(path, cv2.CAP_V4L2): records the properties set."""
+
+    instances = []
+
+    def __init__(self, path, api):
+        self.path, self.api = path, api
+        self.props = {}
+        self.frames = 0
+        self.released = False
+        FakeCapture.instances.append(self)
+
+    def isOpened(self):
+        return True
+
+    def set(self, prop, value):
+        self.props[prop] = value
+        return True
+
+    def get(self, prop):
+        if prop == cv2.CAP_PROP_FRAME_WIDTH:
+            return self.props.get(prop, 0)
+        if prop == cv2.CAP_PROP_FRAME_HEIGHT:
+            return self.props.get(prop, 0)
+        if prop == cv2.CAP_PROP_POS_MSEC:  # driver timestamp: CLOCK_MONOTONIC, 2 ms ago
+            return (time.clock_gettime_ns(time.CLOCK_MONOTONIC) - 2_000_000) / 1e6
+        return 0.0
+
+    def read(self):
+        self.frames += 1
+        w = int(self.props[cv2.CAP_PROP_FRAME_WIDTH])
+        h = int(self.props[cv2.CAP_PROP_FRAME_HEIGHT])
+        return True, np.full((h, w), 9, np.uint8)
+
+    def release(self):
+        self.released = True
+
+
+def test_v4l2_device_sets_properties_and_converts_timestamps(monkeypatch, tmp_path):
+    from capture_node.sources import V4L2Device
+
+    dev_path = tmp_path / "video0"
+    dev_path.write_bytes(b"")
+    monkeypatch.setattr(cv2, "VideoCapture", FakeCapture)
+    d = V4L2Device(str(dev_path), 320, 240, 120.0, "GREY", exposure=50.0, gain=2.0)
+    d.open()
+    cap = FakeCapture.instances[-1]
+    assert cap.api == cv2.CAP_V4L2
+    assert cap.props[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"GREY")
+    assert cap.props[cv2.CAP_PROP_FPS] == 120.0
+    assert cap.props[cv2.CAP_PROP_EXPOSURE] == 50.0 and cap.props[cv2.CAP_PROP_GAIN] == 2.0
+    ok, img, t_ns = d.read()
+    assert ok and img.shape == (240, 320)
+    # the buffer timestamp (2 ms before now on CLOCK_MONOTONIC) as CLOCK_REALTIME
+    assert abs((time.time_ns() - t_ns) - 2_000_000) < 5_000_000
+    d.close()
+    assert cap.released
+    src = LiveSource(f"v4l2:{dev_path}", V4L2Device(str(dev_path), 320, 240, 120.0), 120.0)
+    f = src.read()
+    assert f.index == 0 and f.image.shape == (240, 320) and f.dropped == 0
+    from common.errors import InputError
+
+    with pytest.raises(InputError, match="pixel_format"):
+        V4L2Device(str(dev_path), 320, 240, 120.0, "RGB3")
