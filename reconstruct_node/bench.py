@@ -175,10 +175,10 @@ def run(quick: bool) -> list[dict]:
     lat, labelled = [], []
     for k, fr in enumerate(frames):
         uv = {c.id: fr[i] for i, c in enumerate(cams)}
+        labelled.append(lr.labeller.state.initialized)  # before: the initial frame excluded
         t0 = time.perf_counter()
-        lf = lr.step(k, uv)
+        lr.step(k, uv)
         lat.append(1e3 * (time.perf_counter() - t0))
-        labelled.append(lr.labeller.state.initialized)
     lat = np.array(lat[10:])
     after = np.array(lat)[np.array(labelled[10:])]
     rows.append({"bench": "reconstruct", "case": "live step 4cam x 18",
