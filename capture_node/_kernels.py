@@ -65,7 +65,7 @@ def _bg_at(bg, y, x):
     return bg[y, x]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _half_width(img, yc, xc, dy, dx, half16, max_r, H, W):
     """Distance (in steps) from the centre to the half-maximum crossing along (dy, dx)."""
     prev = float(_blur_at(img, yc, xc, H, W))
@@ -81,7 +81,7 @@ def _half_width(img, yc, xc, dy, dx, half16, max_r, H, W):
     return float(max_r + 1)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, H, W):
     half16 = bg16 + 0.5 * peak16
     max_r = int(math.ceil(max_width)) + 1
@@ -109,7 +109,7 @@ def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, H, W):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _paraboloid(f):
     """Peak of the least-squares quadratic on a 3x3 block f[dy+1, dx+1]."""
     sx = 0.0
@@ -141,7 +141,7 @@ def _paraboloid(f):
     return x, y
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _logpar(lm, l0, lp):
     den = lm - 2.0 * l0 + lp
     if den >= 0.0:
@@ -149,7 +149,7 @@ def _logpar(lm, l0, lp):
     return 0.5 * (lm - lp) / den
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _clampoff(d):
     if d > 1.0:
         return 1.0
@@ -273,55 +273,168 @@ def _profile_model(x0, n, u, s, ev, gv, tv):
         tv[k] = t
 
 
-@njit(cache=True)
-def _fit_profile(p, x0, n, u0, var0, gain, a, b, ev, gv, tv):
+# Abramowitz & Stegun 7.1.26: erf(x) = 1 - t P(t) exp(-x^2), t = 1 / (1 + p x), x >= 0,
+# |error| <= 1.5e-7; with exp(-x^2) already known it costs one division and a polynomial
+_AS_P = 0.3275911
+_AS_A1, _AS_A2, _AS_A3, _AS_A4, _AS_A5 = (0.254829592, -0.284496736, 1.421413741, -1.453152027,
+                                          1.061405429)
+
+
+@njit(cache=True, inline="always")
+def _erf_from_exp(a, e):
+    """erf(a) given e = exp(-a^2) (Abramowitz & Stegun 7.1.26, |error| <= 1.5e-7)."""
+    t = 1.0 / (1.0 + _AS_P * abs(a))
+    y = 1.0 - t * (_AS_A1 + t * (_AS_A2 + t * (_AS_A3 + t * (_AS_A4 + t * _AS_A5)))) * e
+    return math.copysign(y, a)  # branch-free: the sign changes inside every profile
+
+
+@njit(cache=True, inline="always")
+def _profile_model_fast(x0, n, u, s, ev, gv, tv):
+    """:func:`_profile_model` with two exponentials instead of n+1 exponentials and n+1 erf.
+
+    The edges are equally spaced, ``a_k = a_0 + k h`` (h = 1 / (sqrt(2) s)), so
+    ``exp(-a_{k+1}^2) = exp(-a_k^2) E_k`` with ``E_k = exp(-2 a_k h - h^2)`` and
+    ``E_{k+1} = E_k exp(-2 h^2)``; erf from the same exponential (:func:`_erf_from_exp`).
+    Agrees with :func:`_profile_model` to ~2e-7 (erf) and ~1e-14 relative (Gaussian).
+    """
+    h = 1.0 / (math.sqrt(2.0) * s)
+    c = 1.0 / math.sqrt(2.0 * math.pi) / s
+    t0 = x0 - 0.5 - u
+    a = t0 * h
+    e = math.exp(-a * a)
+    step = math.exp(-2.0 * a * h - h * h)
+    q = math.exp(-2.0 * h * h)
+    for k in range(n + 1):
+        ev[k] = _erf_from_exp(a, e)
+        gv[k] = c * e
+        tv[k] = t0 + k
+        e *= step
+        step *= q
+        a += h
+
+
+#: the first Gauss-Newton step of a profile fit starts at the width PROFILE_S0 and, for a full
+#: 7-pixel profile, at u0 - x0 in [R - 1, R + 1] (the 3x3 start is clamped to +-1 px): the
+#: pixel-integrated Gaussian and its derivatives there are tabulated at PROFILE_TAB_STEPS
+#: phases per pixel and interpolated linearly (error < 1e-6, far below the noise)
+PROFILE_S0 = 1.2
+PROFILE_TAB_STEPS = 256
+
+
+def _make_profile_table():
+    n = 2 * MARGINAL_RADIUS + 1
+    s = PROFILE_S0
+    r2s = 1.0 / (math.sqrt(2.0) * s)
+    c = 1.0 / math.sqrt(2.0 * math.pi) / s
+    m = 2 * PROFILE_TAB_STEPS
+    tab = np.empty((m + 1, 3, n))
+    for k in range(m + 1):
+        phi = MARGINAL_RADIUS - 1.0 + k / PROFILE_TAB_STEPS
+        for i in range(n):
+            ta = i + 0.5 - phi
+            tb = i - 0.5 - phi
+            a = ta * r2s
+            b = tb * r2s
+            ga = c * math.exp(-a * a)
+            gb = c * math.exp(-b * b)
+            tab[k, 0, i] = 0.5 * (math.erf(a) - math.erf(b))
+            tab[k, 1, i] = -(ga - gb)
+            tab[k, 2, i] = -(ga * ta - gb * tb) / s
+    return tab
+
+
+_PROFILE_TAB = _make_profile_table()
+
+
+@njit(cache=True, inline="always")
+def _profile_jac(x0, n, u, s, gg, dd, ss, ev, gv, tv):
+    """Pixel-integrated unit Gaussian g, dg/du, dg/ds at pixels x0 .. x0+n-1 into gg, dd, ss."""
+    phi = u - x0
+    if s == PROFILE_S0 and n == 2 * MARGINAL_RADIUS + 1 and (
+            MARGINAL_RADIUS - 1.0 <= phi <= MARGINAL_RADIUS + 1.0):
+        tab = _PROFILE_TAB
+        q = (phi - (MARGINAL_RADIUS - 1.0)) * PROFILE_TAB_STEPS
+        k = int(q)
+        if k >= 2 * PROFILE_TAB_STEPS:
+            k = 2 * PROFILE_TAB_STEPS - 1
+        f = q - k
+        f0 = 1.0 - f
+        for i in range(n):
+            gg[i] = f0 * tab[k, 0, i] + f * tab[k + 1, 0, i]
+            dd[i] = f0 * tab[k, 1, i] + f * tab[k + 1, 1, i]
+            ss[i] = f0 * tab[k, 2, i] + f * tab[k + 1, 2, i]
+        return
+    _profile_model_fast(x0, n, u, s, ev, gv, tv)
+    rs = 1.0 / s
+    for i in range(n):
+        gg[i] = 0.5 * (ev[i + 1] - ev[i])
+        dd[i] = -(gv[i + 1] - gv[i])
+        ss[i] = -(gv[i + 1] * tv[i + 1] - gv[i] * tv[i]) * rs
+
+
+@njit(cache=True, inline="always")
+def _fit_profile(p, x0, n, u0, var0, gain, scr):
     """Weighted Gauss-Newton fit of A * pixel-integrated Gaussian(u, s) to a 1-D profile.
 
     ``p[:n]`` are background-subtracted marginal sums at pixels ``x0 .. x0+n-1``; ``var0`` the
-    variance of an element without signal.  Returns u (``u0`` when the fit fails).
+    variance of an element without signal; ``scr`` (>= 8, >= n+1) scratch rows 2..7.
+    Returns u (``u0`` when the fit fails).
     """
+    gg = scr[2]
+    dd = scr[3]
+    ss = scr[4]
+    ev = scr[5]
+    gv = scr[6]
+    tv = scr[7]
     u = u0
-    s = 1.2
-    _profile_model(x0, n, u, s, ev, gv, tv)
+    s = PROFILE_S0
+    _profile_jac(x0, n, u, s, gg, dd, ss, ev, gv, tv)
     num = 0.0
     den = 0.0
     for i in range(n):
-        g = 0.5 * (ev[i + 1] - ev[i])
+        g = gg[i]
         num += g * p[i]
         den += g * g
     if not num > 0.0:
         return u0
     A = num / den
+    rg = 1.0 / gain
     for it in range(MARGINAL_ITERS):
         if it > 0:
-            _profile_model(x0, n, u, s, ev, gv, tv)
-        a[:, :] = 0.0
-        b[:] = 0.0
+            _profile_jac(x0, n, u, s, gg, dd, ss, ev, gv, tv)
+        # normal equations in scalars (no scratch-array traffic)
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        b0 = b1 = b2 = 0.0
         for i in range(n):
-            g = 0.5 * (ev[i + 1] - ev[i])
-            du = -(gv[i + 1] - gv[i])
-            ds = -(gv[i + 1] * tv[i + 1] - gv[i] * tv[i]) / s
+            g = gg[i]
             m = A * g
-            w = 1.0 / (var0 + (m if m > 0.0 else 0.0) / gain)
+            w = 1.0 / (var0 + (m if m > 0.0 else 0.0) * rg)
             r = p[i] - m
-            j0 = A * du
+            j0 = A * dd[i]
             j1 = g
-            j2 = A * ds
-            a[0, 0] += w * j0 * j0
-            a[0, 1] += w * j0 * j1
-            a[0, 2] += w * j0 * j2
-            a[1, 1] += w * j1 * j1
-            a[1, 2] += w * j1 * j2
-            a[2, 2] += w * j2 * j2
-            b[0] += w * j0 * r
-            b[1] += w * j1 * r
-            b[2] += w * j2 * r
-        a[1, 0] = a[0, 1]
-        a[2, 0] = a[0, 2]
-        a[2, 1] = a[1, 2]
-        ok, d0, d1, d2 = _solve3(a, b)
-        if not ok:
+            j2 = A * ss[i]
+            wj0 = w * j0
+            wj1 = w * j1
+            wj2 = w * j2
+            a00 += wj0 * j0
+            a01 += wj0 * j1
+            a02 += wj0 * j2
+            a11 += wj1 * j1
+            a12 += wj1 * j2
+            a22 += wj2 * j2
+            b0 += wj0 * r
+            b1 += wj1 * r
+            b2 += wj2 * r
+        # Cramer's rule for the symmetric 3x3 system
+        c00 = a11 * a22 - a12 * a12
+        c01 = a01 * a22 - a12 * a02
+        c02 = a01 * a12 - a11 * a02
+        det = a00 * c00 - a01 * c01 + a02 * c02
+        if not abs(det) > 1e-300:
             return u0
+        d0 = (b0 * c00 - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a12 - a11 * b2)) / det
+        d1 = (a00 * (b1 * a22 - a12 * b2) - b0 * c01 + a02 * (a01 * b2 - b1 * a02)) / det
+        d2 = (a00 * (a11 * b2 - b1 * a12) - a01 * (a01 * b2 - b1 * a02) + b0 * c02) / det
         u += d0
         A += d1
         s += d2
@@ -330,7 +443,7 @@ def _fit_profile(p, x0, n, u0, var0, gain, a, b, ev, gv, tv):
     return u
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
     """Position from Gauss-Newton fits to the row and column sums of the raw 7x7 block.
 
@@ -347,26 +460,39 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
     # scratch rows (no allocation per dot): profiles, then erf / Gaussian / offset at the edges
     px = scr[0]
     py = scr[1]
-    px[:] = 0.0
-    py[:] = 0.0
-    bsum = 0.0
-    for j in range(ny):
+    if bg.shape[0] == 1:
+        # scalar background: integer sums of the raw block, background subtracted once
+        b0 = bg[0, 0]
         for i in range(nx):
-            val = float(img[y0 + j, x0 + i]) - _bg_at(bg, y0 + j, x0 + i)
-            px[i] += val
-            py[j] += val
-            bsum += _bg_at(bg, y0 + j, x0 + i)
-    bmean = bsum / (nx * ny)
-    b = scr[2]
-    ev = scr[3]
-    gv = scr[4]
-    tv = scr[5]
-    u = _fit_profile(px, x0, nx, u0, ny * (read_var + bmean / gain), gain, a, b, ev, gv, tv)
-    v = _fit_profile(py, y0, ny, v0, nx * (read_var + bmean / gain), gain, a, b, ev, gv, tv)
+            px[i] = 0.0
+        for j in range(ny):
+            row = img[y0 + j]
+            rsum = 0
+            for i in range(nx):
+                q = np.int64(row[x0 + i])
+                rsum += q
+                px[i] += q
+            py[j] = rsum - nx * b0
+        for i in range(nx):
+            px[i] -= ny * b0
+        bmean = b0
+    else:
+        px[:] = 0.0
+        py[:] = 0.0
+        bsum = 0.0
+        for j in range(ny):
+            for i in range(nx):
+                val = float(img[y0 + j, x0 + i]) - _bg_at(bg, y0 + j, x0 + i)
+                px[i] += val
+                py[j] += val
+                bsum += _bg_at(bg, y0 + j, x0 + i)
+        bmean = bsum / (nx * ny)
+    u = _fit_profile(px, x0, nx, u0, ny * (read_var + bmean / gain), gain, scr)
+    v = _fit_profile(py, y0, ny, v0, nx * (read_var + bmean / gain), gain, scr)
     return u, v
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, a, scr, H, W):
     for j in range(3):
         for i in range(3):
@@ -446,7 +572,7 @@ def _plateau(img, y0, x0, v16, stack, visit, vid, H, W):
     return is_max, n, fy, fx, sy / n, sx / n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _B_span(img, brow, sl, r, xa, xb, H, W):
     """Blurred row r, columns [xa, xb], into row ``sl`` of ``brow``.
 
@@ -470,7 +596,7 @@ def _B_span(img, brow, sl, r, xa, xb, H, W):
         brow[sl, xb] = _blur_at(img, r, xb, H, W)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _scan_row(row, words, y, use_words, rt, KW, runs, slot, W):
     """Runs [xa, xb] of hot columns (> rt) of row y into runs[slot]; returns their number.
 
@@ -600,7 +726,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     a3 = np.empty((3, 3))
     pend = np.empty((max(K, 64), 6))
     npend = 0
-    scr = np.empty((6, 2 * MARGINAL_RADIUS + 2))
+    scr = np.empty((8, 2 * MARGINAL_RADIUS + 2))
     n_found = 0
     n_rej = 0
     for r in range(H + 1):

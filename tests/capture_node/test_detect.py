@@ -149,3 +149,21 @@ def test_accuracy_and_false_positives():
     for _ in range(10):
         noise = spots.add_noise(np.full((240, 320), spots.BACKGROUND_DN), rng)
         assert len(d.detect(noise)) == 0
+
+
+def test_profile_jacobian_table_and_fast_model_match_exact():
+    """The tabulated first Gauss-Newton step and the two-exponential model against scipy erf."""
+    from capture_node import _kernels as K
+    from capture_node.detect import _int_gauss_ref
+
+    n = 2 * K.MARGINAL_RADIUS + 1
+    scr = np.empty((8, n + 1))
+    rng = np.random.default_rng(4)
+    for phi, s in [(p, K.PROFILE_S0) for p in rng.uniform(2.0, 4.0, 40)] + [
+            (2.0, K.PROFILE_S0), (4.0, K.PROFILE_S0), (1.5, K.PROFILE_S0), (3.3, 0.9), (2.7, 1.7)]:
+        x0 = 17
+        K._profile_jac(x0, n, x0 + phi, s, scr[2], scr[3], scr[4], scr[5], scr[6], scr[7])
+        g, du, ds = _int_gauss_ref(x0 + np.arange(n, dtype=np.float64), x0 + phi, s)
+        np.testing.assert_allclose(scr[2, :n], g, atol=1e-6)
+        np.testing.assert_allclose(scr[3, :n], du, atol=2e-6)
+        np.testing.assert_allclose(scr[4, :n], ds, atol=2e-6)
