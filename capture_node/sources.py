@@ -267,6 +267,10 @@ def decode_frame(m: dict) -> tuple[np.ndarray, np.ndarray | None]:
     raise ValueError(f"unknown frame encoding {enc!r}")
 
 
+#: frames a paced simulated camera buffers before it overwrites the oldest (V4L2 buffer count)
+BUFFERS = 4
+
+
 class SimSource(FrameSource):
     """``sim:SPEC``: wraps :class:`common.sim.frames.SimFrameSource`.
 
@@ -296,6 +300,11 @@ class SimSource(FrameSource):
         self._n = 0
 
     def read(self) -> Frame | None:
+        if self.paced and self._prev is not None:
+            # like a camera with BUFFERS buffers: a reader further behind loses the oldest
+            due = int((time.time_ns() - self.sim.t0_ns) * 1e-9 * self.rate_hz)
+            if due - (self._prev + 1) >= BUFFERS:
+                self.sim.skip_to = due - BUFFERS + 1
         try:
             k, t_ns, img = next(self._it)
         except StopIteration:

@@ -169,6 +169,7 @@ def _write_studio(out: Path, ports: dict, calibration: Path, arm_session: Path |
                   f'control = "tcp://127.0.0.1:{ports["tracker_control"]}"',
                   f'camera = "{ARM_CAMERA}"', f'arm = "{arm_session / "arm.toml"}"',
                   f'calibration = "{arm_session / "ground_truth" / "calibration.toml"}"',
+                  f'background = "replay:{arm_session}"',
                   'rate_hz = 30', '']
     lines += ['[synth]', f'publish = "tcp://127.0.0.1:{ports["synth"]}"',
               f'command = "tcp://127.0.0.1:{ports["synth_command"]}"', '']
@@ -210,6 +211,22 @@ class Processes:
                 p.wait()
             codes[n] = p.returncode
         return codes
+
+
+def _wait_status(endpoint: str, node: str, timeout_s: float) -> bool:
+    """True once ``status/<node>`` is heard on ``endpoint`` (False after ``timeout_s``)."""
+    from .messages import MessageError
+    from .transport import Subscriber
+
+    end = time.monotonic() + timeout_s
+    with Subscriber(endpoint, [f"status/{node}"]) as sub:
+        while time.monotonic() < end:
+            try:
+                if sub.recv(200) is not None:
+                    return True
+            except MessageError:
+                continue
+    return False
 
 
 def _collect_status(endpoints: list[str], seconds: float, want: set[str]) -> dict[str, dict]:
@@ -317,6 +334,21 @@ def run(args) -> dict:
     if not have_arm:
         failed.append("tracking")
 
+    # offline tracking first: it also fills the numba cache the live tracker then loads
+    if have_arm:
+        with Stage(report, "tracking") as st:
+            rc, tail = _lumocap(["track-arm", "--source", f"replay:{arm_session}",
+                                 "--background", f"replay:{arm_session}",
+                                 "--calibration", arm_session / "ground_truth" / "calibration.toml",
+                                 "--arm", arm_session / "arm.toml", "--out", out / "arm.csv",
+                                 "--json", out / "track_arm.json"], logs / "track-arm.log", 900)
+            st["offline"] = _read_json(out / "track_arm.json") or {"exit": rc, "output": tail}
+            if rc != 0:
+                raise RuntimeError(f"track-arm failed ({rc}): {tail}")
+        if not report["tracking"]["ok"] and "tracking" not in failed:
+            failed.append("tracking")
+
+
     # 3. live: nodes as processes --------------------------------------------
     names = [f"cam{i + 1}" for i in range(N_CAMERAS)] + [ARM_CAMERA, "reconstruct", "tracker",
                                                           "tracker_control", "synth",
@@ -341,6 +373,10 @@ def run(args) -> dict:
                 procs.start(f"capture-cam{i + 1}", "capture_node",
                             ["--config", studio, "--camera", f"cam{i + 1}"])
             if have_arm:
+                # the arm camera replays from its first frame at once: start it only when the
+                # tracker listens, or its first frames would go unheard
+                st["tracker_ready"] = _wait_status(f"tcp://127.0.0.1:{ports['tracker']}",
+                                                   "tracker", STARTUP_S)
                 procs.start(f"capture-{ARM_CAMERA}", "capture_node",
                             ["--config", studio, "--camera", ARM_CAMERA])
             endpoints = [f"tcp://127.0.0.1:{ports[n]}" for n in
@@ -390,19 +426,6 @@ def run(args) -> dict:
             raise RuntimeError(f"reconstruct failed ({rc}): {tail}")
     if not report["reconstruction"]["ok"]:
         failed.append("reconstruction")
-
-    if have_arm:
-        with Stage(report, "tracking") as st:
-            rc, tail = _lumocap(["track-arm", "--source", f"replay:{arm_session}",
-                                 "--background", f"replay:{arm_session}",
-                                 "--calibration", arm_session / "ground_truth" / "calibration.toml",
-                                 "--arm", arm_session / "arm.toml", "--out", out / "arm.csv",
-                                 "--json", out / "track_arm.json"], logs / "track-arm.log", 900)
-            st["offline"] = _read_json(out / "track_arm.json") or {"exit": rc, "output": tail}
-            if rc != 0:
-                raise RuntimeError(f"track-arm failed ({rc}): {tail}")
-        if not report["tracking"]["ok"] and "tracking" not in failed:
-            failed.append("tracking")
 
     for name in ("synthesis", "mapping"):
         report[name] = {"ok": None, "status": "not implemented yet: motion models and skeleton "

@@ -21,6 +21,10 @@ studio at the same instant, as real cameras watch the same world: it replaces
 frames it missed are skipped without rendering, like a camera switched on
 late), so frame counters and times agree across capture nodes.
 
+Setting the attribute ``skip_to`` makes the next frame yielded the frame of
+that index (the ones between are skipped without rendering): a paced reader
+that fell behind loses the oldest frames, as a camera does.
+
 ``offset_s`` (constructor) overrides ``offset_ms``: a capture node passes its
 ``[[camera]] time_offset_s`` there.
 
@@ -108,6 +112,7 @@ class SimFrameSource:
                                  exposure_s=self.exposure_s, stray=p.get("stray", 0))
         self.n_frames = self.actor.n_frames
         self.loop = bool(p.get("loop", 0))
+        self.skip_to: int | None = None  # a paced reader that fell behind jumps ahead
         self.epoch_ns = p.get("epoch_ns")
         if self.epoch_ns is not None:
             self.t0_ns = int(self.epoch_ns)
@@ -153,6 +158,11 @@ class SimFrameSource:
             if self.drop > 0:  # keep the drop pattern of the frames skipped
                 self._drop_rng.random(max(0, k - 1))
         while True:
+            if self.skip_to is not None:  # frames a late reader missed are never rendered
+                if self.skip_to > k and self.drop > 0:
+                    self._drop_rng.random(self.skip_to - k)
+                k = max(k, self.skip_to)
+                self.skip_to = None
             if k >= T and not self.loop:
                 return
             kk = k % T
