@@ -101,6 +101,7 @@ class ReconstructSection:
     segment_accel: bool = True
     segment_slow: bool = True
     interpolate: str = "auto"  # auto | on | off: 2-D tracks to studio time (unsynchronized)
+    max_backlog: int = 4  # live: frames ready at once beyond this many newest are skipped
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,9 @@ class ReconstructNode:
                 raise InputError(f"calibration: camera {c.id} has no extrinsics (rvec/tvec)")
         if missing:
             log.warning("cameras %s are not calibrated: their dots are ignored", missing)
+        from ._kernels import warm_up
+
+        warm_up()  # JIT now, not on the first frame (a first-frame stall would be drained)
         self.np = np
         self.studio = cfg.studio.name
         self.src = src
@@ -61,6 +64,8 @@ class ReconstructNode:
         self.ignored = 0
         self.last_frame = None
         self.lost = 0
+        self.skipped = 0  # stale frames drained when behind (counted in dropped)
+        self.max_backlog = max(1, int(getattr(sec, "max_backlog", 4)))
 
     def feed(self, topic: str, payload: bytes, now_ns: int) -> None:
         """One received message; raises MessageError for an invalid one."""
@@ -78,7 +83,19 @@ class ReconstructNode:
 
         now = time.time_ns() if now_ns is None else now_ns
         out = []
-        for k, msgs in self.asm.ready(now):
+        ready = self.asm.ready(now)
+        if len(ready) > self.max_backlog:
+            # behind (machine load, a burst): drain the queue instead of accumulating
+            # latency — only the newest max_backlog frames are reconstructed, the
+            # stale ones are counted as skipped (status: dropped)
+            n_skip = len(ready) - self.max_backlog
+            self.skipped += n_skip
+            ready = ready[n_skip:]
+            if self.last_frame is not None:
+                # frames missing before the skipped ones are lost; the skipped are not
+                self.lost += max(0, ready[0][0] - self.last_frame - 1 - n_skip)
+            self.last_frame = ready[0][0] - 1
+        for k, msgs in ready:
             uv = {c: m["dots"] for c, m in msgs.items()}
             t_ns = max(m["t_ns"] for m in msgs.values())
             dt = None
@@ -161,9 +178,10 @@ def main(argv: list[str] | None = None) -> int:
             except Exception as e:  # a bug on one frame must not kill the node
                 hb.error(e)
                 log.exception("frame failed")
-            hb.dropped = node.asm.counters["late"] + node.lost
+            hb.dropped = node.asm.counters["late"] + node.lost + node.skipped
             hb.extra = {"frames": node.seq, "incomplete": node.asm.counters["incomplete"],
-                        "late": node.asm.counters["late"], "lost": node.lost}
+                        "late": node.asm.counters["late"], "lost": node.lost,
+                        "skipped": node.skipped}
             hb.publish_if_due(pub)
     finally:
         hb.state = "stopped"

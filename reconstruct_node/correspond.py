@@ -49,7 +49,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error
+from ._kernels import refine_nview_nb, triangulate_nview_nb
+from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
+
+
+def _tri(P, xy, mask=None):
+    """:func:`triangulate_nview` through its numba kernel (same contract)."""
+    xy = np.ascontiguousarray(xy, dtype=np.float64)
+    ok = np.isfinite(xy).all(axis=2)
+    if mask is not None:
+        ok &= np.asarray(mask, bool)
+    return triangulate_nview_nb(P, xy, np.ascontiguousarray(ok))
+
+
+def _refine(P, xy, X, mask, weight, iterations=3):
+    """:func:`refine_nview` through its numba kernel (same contract)."""
+    xy = np.ascontiguousarray(xy, dtype=np.float64)
+    m = np.ones(xy.shape[:2], bool) if mask is None else np.ascontiguousarray(mask, dtype=bool)
+    w2 = np.ascontiguousarray(np.asarray(weight, float) ** 2)
+    return refine_nview_nb(P, xy, np.ascontiguousarray(X, dtype=np.float64), m, w2, iterations)
 
 
 @dataclass(frozen=True)
@@ -271,9 +289,9 @@ class Grouper:
         return float(e.max()), float(e.mean()), b - a + 1
 
     def _triangulate(self, xy: np.ndarray, mask: np.ndarray, refine: bool) -> np.ndarray:
-        X = triangulate_nview(self.Rt, xy, mask)
+        X = _tri(self.Rt, xy, mask)
         if refine:
-            X = refine_nview(self.Rt, xy, X, mask, self.f)
+            X = _refine(self.Rt, xy, X, mask, self.f)
             if self.rules.outlier_px > 0:
                 X = self._drop_outliers(xy, mask, X)
         return X
@@ -309,8 +327,8 @@ class Grouper:
         # leave the worst ray out and see how far it is from the others' point
         m2 = mask[:, rows].copy()
         m2[worst, np.arange(len(rows))] = False
-        Xo = triangulate_nview(self.Rt, xy[:, rows], m2)
-        Xo = refine_nview(self.Rt, xy[:, rows], Xo, m2, self.f)
+        Xo = _tri(self.Rt, xy[:, rows], m2)
+        Xo = _refine(self.Rt, xy[:, rows], Xo, m2, self.f)
         eo = self.reprojection_px(xy[:, rows], Xo)
         e_out = eo[worst, np.arange(len(rows))]
         rest = np.sqrt(np.nanmean(np.where(m2, eo, np.nan) ** 2, axis=0))
@@ -499,7 +517,7 @@ class Grouper:
                 for c, s_ in list(g[ti].items()) + list(g[tj].items()):
                     xy_[c, 0] = self._xy_of(s_, where)
                     dv[c, 0] = dirs[c][where[s_][1]]
-                Xj = triangulate_nview(self.Rt, xy_)[0]
+                Xj = _tri(self.Rt, xy_)[0]
                 if not np.nanmax(point_ray_distance(self.centers, dv[:, 0], Xj)) < r.attach_m:
                     continue
                 if self._conflict(ti, tj):
@@ -588,7 +606,7 @@ class Grouper:
             for c, s_ in list(g[est[best[i]]].items()) + [(int(cams[i]), lone[i])]:
                 xy_[c, n_] = self._xy_of(s_, where)
                 dd[c, n_] = dirs[c][where[s_][1]]
-        Xc = triangulate_nview(self.Rt, xy_)
+        Xc = _tri(self.Rt, xy_)
         dm = np.nanmax(point_ray_distance(self.centers[:, None, :], dd, Xc[None]), axis=0)
         ok[cand[~(dm < r.attach_m)]] = False
         linked = False
@@ -680,7 +698,7 @@ class Grouper:
             for c, (s,) in by_cam.items():
                 xy[c, 0] = self._xy_of(s, where)
                 dd[c, 0] = dirs[c][where[s][1]]
-            X = triangulate_nview(self.Rt, xy)[0]
+            X = _tri(self.Rt, xy)[0]
             if not np.linalg.norm(X - P[q]) < r.predict_m:
                 continue
             rd = point_ray_distance(self.centers, dd[:, 0], X)
@@ -739,7 +757,7 @@ class Grouper:
                         xy_[c, m] = self._xy_of(s_, where)
                         dv[c, m] = dirs[c][where[s_][1]]
                     tri.append((A[i], B[j], sc))
-            X = triangulate_nview(self.Rt, xy_)
+            X = _tri(self.Rt, xy_)
             dm = np.nanmax(point_ray_distance(self.centers[:, None, :], dv, X[None]), axis=0)
             depth = np.einsum("cj,nj->cn", self.Rt[[ca, cb, cc], 2, :3], X) \
                 + self.Rt[[ca, cb, cc], 2, 3][:, None]

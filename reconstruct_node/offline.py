@@ -28,13 +28,15 @@ from .segments import SegmentRules, SegmentTracker
 
 
 def rays_of(cam, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Normalized undistorted coordinates (N, 2) and world unit rays (N, 3) of pixels."""
-    uv = np.asarray(uv_px, float).reshape(-1, 2)
-    # Gauss-Newton converges to machine precision in a few steps for lens distortion
-    xy = cam.undistort(uv, iterations=5)
-    d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ cam.R
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return xy, d
+    """Normalized undistorted coordinates (N, 2) and world unit rays (N, 3) of pixels.
+
+    Gauss-Newton (5 iterations: machine precision for lens distortion) in the
+    numba kernel :func:`reconstruct_node._kernels.undistort_rays`
+    (numpy reference: ``undistort_rays_ref``, ``Camera.undistort``).
+    """
+    from ._kernels import undistort_rays
+
+    return undistort_rays(cam, uv_px, iterations=5)
 
 
 def shift_to_studio_time(table: SegmentTable, sids, xy, dirs, cams, dt_frames, t):

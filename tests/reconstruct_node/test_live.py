@@ -141,7 +141,8 @@ def test_node_process_replays_a_session(tmp_path, free_port):
         lines += ['[[camera]]', f'id = "{c.id}"', 'source = "sim:x"',
                   f'publish = "tcp://127.0.0.1:{ports[i]}"', '']
     lines += ['[reconstruct]', f'publish = "tcp://127.0.0.1:{node_port}"',
-              f'calibration = "{cal}"']
+              f'calibration = "{cal}"',
+              'max_backlog = 1000']  # replayed at 2x real time: every frame is expected
     studio.write_text("\n".join(lines) + "\n")
     pubs = [Publisher(f"tcp://127.0.0.1:{p}") for p in ports]
     sub = Subscriber([f"tcp://127.0.0.1:{node_port}"], ["markers/", "status/"])
@@ -197,3 +198,32 @@ def test_node_process_replays_a_session(tmp_path, free_port):
         for p in pubs:
             p.close()
         sub.close()
+
+
+def test_node_drains_a_backlog_instead_of_accumulating_latency():
+    """Frames ready at once beyond max_backlog are skipped (counted), not queued."""
+    cams = _rig(4)
+    xyz = _walk(1.0)
+    frames, _ = project_dots(cams, xyz, noise_px=0.1, seed=2)
+    node = ReconstructNode(_cfg(cams, max_backlog=3), Calibration(cams))
+    msgs = _dots_msgs(cams, frames)
+    n_first = 20 * len(cams)
+    outs = []
+    for c, t_ns, p in msgs[:n_first]:  # in time: one frame per step
+        node.feed(f"dots/{cams[c].id}", p, t_ns)
+        outs += node.step(t_ns)
+    assert len(outs) == 20 and node.skipped == 0
+    # the node stalled: the next 10 frames arrive all at once
+    burst = msgs[n_first:n_first + 10 * len(cams)]
+    for c, t_ns, p in burst:
+        node.feed(f"dots/{cams[c].id}", p, t_ns)
+    got = node.step(burst[-1][1])
+    assert len(got) == 3 and node.skipped == 7 and node.lost == 0
+    frames_out = [decode(p, "markers")["frame"] for _, p, _ in got]
+    assert frames_out == [27, 28, 29]
+    # and it keeps going afterwards, one frame per step
+    for c, t_ns, p in msgs[n_first + 10 * len(cams):n_first + 14 * len(cams)]:
+        node.feed(f"dots/{cams[c].id}", p, t_ns)
+        got = node.step(t_ns)
+        assert len(got) <= 1
+    assert node.skipped == 7 and node.lost == 0

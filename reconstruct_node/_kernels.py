@@ -1,0 +1,186 @@
+"""numba kernels of the live per-frame hot spots, each beside its plain-numpy reference.
+
+* :func:`undistort_rays` — distorted pixels → undistorted normalized
+  coordinates and world unit rays (reference: :func:`undistort_rays_ref`,
+  i.e. ``Camera.undistort`` then ``[x, y, 1] @ R`` normalized).
+* :func:`triangulate_nview_nb` — thesis eq. B.28 (SVD of the stacked, row-
+  normalized ``x P3 - P1``, ``y P3 - P2`` rows), same contract as
+  :func:`reconstruct_node.triangulate.triangulate_nview` (the reference).
+* :func:`refine_nview_nb` — Gauss-Newton on the weighted reprojection error,
+  same contract as :func:`reconstruct_node.triangulate.refine_nview`.
+
+The numpy versions stay the public API (the calibration package uses them);
+these kernels are what the grouper calls every frame, where numpy's per-call
+overhead on arrays of a few elements dominated the live step.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, error_model="numpy")
+def _undistort_rays(uv_px, fx, fy, cx, cy, dist, R, iterations):
+    n = uv_px.shape[0]
+    xy = np.empty((n, 2))
+    d = np.empty((n, 3))
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    anyd = (k1 != 0.0) or (k2 != 0.0) or (p1 != 0.0) or (p2 != 0.0) or (k3 != 0.0)
+    for i in range(n):
+        xd = (uv_px[i, 0] - cx) / fx
+        yd = (uv_px[i, 1] - cy) / fy
+        x, y = xd, yd
+        if anyd:
+            for _ in range(iterations):
+                r2 = x * x + y * y
+                radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+                f_x = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+                f_y = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+                a = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+                b = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+                dd = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+                det = a * dd - b * b
+                dx = (dd * f_x - b * f_y) / det
+                dy = (-b * f_x + a * f_y) / det
+                x -= dx
+                y -= dy
+                if abs(dx) < 1e-15 and abs(dy) < 1e-15:
+                    break
+        xy[i, 0] = x
+        xy[i, 1] = y
+        # [x, y, 1] @ R
+        s = 0.0
+        for j in range(3):
+            v = x * R[0, j] + y * R[1, j] + R[2, j]
+            d[i, j] = v
+            s += v * v
+        s = np.sqrt(s)
+        for j in range(3):
+            d[i, j] /= s
+    return xy, d
+
+
+def undistort_rays(cam, uv_px: np.ndarray, iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Normalized undistorted coordinates (N, 2) and world unit rays (N, 3) of pixels (N, 2)."""
+    uv = np.ascontiguousarray(np.asarray(uv_px, float).reshape(-1, 2))
+    return _undistort_rays(uv, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
+                           np.ascontiguousarray(np.asarray(cam.dist, float)),
+                           np.ascontiguousarray(cam.R, dtype=np.float64), int(iterations))
+
+
+def undistort_rays_ref(cam, uv_px: np.ndarray, iterations: int = 5
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """numpy reference of :func:`undistort_rays`."""
+    uv = np.asarray(uv_px, float).reshape(-1, 2)
+    xy = cam.undistort(uv, iterations=iterations)
+    d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ cam.R
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return xy, d
+
+
+@njit(cache=True, error_model="numpy")
+def triangulate_nview_nb(P, xy, mask):
+    """Kernel of eq. B.28: P (C, 3, 4), xy (C, N, 2), mask (C, N) bool -> (N, 3)."""
+    C, N = xy.shape[0], xy.shape[1]
+    out = np.full((N, 3), np.nan)
+    A = np.zeros((2 * C, 4))
+    for n in range(N):
+        A[:, :] = 0.0
+        used = 0
+        for c in range(C):
+            x, y = xy[c, n, 0], xy[c, n, 1]
+            if not mask[c, n] or not (np.isfinite(x) and np.isfinite(y)):
+                continue
+            used += 1
+            s1 = 0.0
+            s2 = 0.0
+            for j in range(4):
+                a1 = x * P[c, 2, j] - P[c, 0, j]
+                a2 = y * P[c, 2, j] - P[c, 1, j]
+                A[2 * c, j] = a1
+                A[2 * c + 1, j] = a2
+                s1 += a1 * a1
+                s2 += a2 * a2
+            s1 = max(np.sqrt(s1), 1e-300)
+            s2 = max(np.sqrt(s2), 1e-300)
+            for j in range(4):
+                A[2 * c, j] /= s1
+                A[2 * c + 1, j] /= s2
+        if used < 2:
+            continue
+        _, _, vt = np.linalg.svd(A)
+        w = vt[3, 3]
+        for j in range(3):
+            out[n, j] = vt[3, j] / w
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def refine_nview_nb(P, xy, xyz0, mask, w2, iterations):
+    """Kernel of the Gauss-Newton refinement: weights ``w2 (C,)`` are squared weights."""
+    C, N = xy.shape[0], xy.shape[1]
+    X = xyz0.copy()
+    H = np.zeros((3, 3))
+    g = np.zeros(3)
+    for n in range(N):
+        if not (np.isfinite(X[n, 0]) and np.isfinite(X[n, 1]) and np.isfinite(X[n, 2])):
+            continue
+        nok = 0
+        for c in range(C):
+            if mask[c, n] and np.isfinite(xy[c, n, 0]) and np.isfinite(xy[c, n, 1]):
+                nok += 1
+        if nok < 2:
+            continue
+        x0, x1, x2 = X[n, 0], X[n, 1], X[n, 2]
+        for _ in range(iterations):
+            H[:, :] = 0.0
+            g[:] = 0.0
+            for c in range(C):
+                if not (mask[c, n] and np.isfinite(xy[c, n, 0]) and np.isfinite(xy[c, n, 1])):
+                    continue
+                p0 = P[c, 0, 0] * x0 + P[c, 0, 1] * x1 + P[c, 0, 2] * x2 + P[c, 0, 3]
+                p1 = P[c, 1, 0] * x0 + P[c, 1, 1] * x1 + P[c, 1, 2] * x2 + P[c, 1, 3]
+                z = P[c, 2, 0] * x0 + P[c, 2, 1] * x1 + P[c, 2, 2] * x2 + P[c, 2, 3]
+                if abs(z) < 1e-9:
+                    z = 1e-9
+                u = p0 / z
+                v = p1 / z
+                ru = u - xy[c, n, 0]
+                rv = v - xy[c, n, 1]
+                for i in range(3):
+                    ju_i = (P[c, 0, i] - u * P[c, 2, i]) / z
+                    jv_i = (P[c, 1, i] - v * P[c, 2, i]) / z
+                    g[i] += w2[c] * (ju_i * ru + jv_i * rv)
+                    for j in range(3):
+                        ju_j = (P[c, 0, j] - u * P[c, 2, j]) / z
+                        jv_j = (P[c, 1, j] - v * P[c, 2, j]) / z
+                        H[i, j] += w2[c] * (ju_i * ju_j + jv_i * jv_j)
+            tr = H[0, 0] + H[1, 1] + H[2, 2]
+            if not (tr > 0.0 and np.isfinite(tr)):
+                break
+            for i in range(3):
+                H[i, i] += 1e-12 * tr
+            dx = np.linalg.solve(H, g)
+            x0 -= dx[0]
+            x1 -= dx[1]
+            x2 -= dx[2]
+            if max(abs(dx[0]), abs(dx[1]), abs(dx[2])) < 1e-9:
+                break
+        X[n, 0] = x0
+        X[n, 1] = x1
+        X[n, 2] = x2
+    return X
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, not on the first live frame."""
+    P = np.zeros((2, 3, 4))
+    P[:, 0, 0] = P[:, 1, 1] = P[:, 2, 2] = 1.0
+    P[1, 0, 3] = -1.0
+    P[:, 2, 3] = 5.0
+    xy = np.zeros((2, 1, 2))
+    m = np.ones((2, 1), bool)
+    X = triangulate_nview_nb(P, xy, m)
+    refine_nview_nb(P, xy, X, m, np.ones(2), 1)
+    _undistort_rays(np.zeros((1, 2)), 1.0, 1.0, 0.0, 0.0, np.full(5, 0.01), np.eye(3), 2)

@@ -1,0 +1,70 @@
+"""numba kernels of the live step against their numpy references."""
+from __future__ import annotations
+
+import numpy as np
+
+from common.camera import Camera
+from reconstruct_node._kernels import (refine_nview_nb, triangulate_nview_nb, undistort_rays,
+                                       undistort_rays_ref)
+from reconstruct_node.triangulate import refine_nview, triangulate_nview
+
+
+def _cams(dist=(-0.25, 0.08, 0.001, -0.0015, -0.01)):
+    from common.sim.rig import default_rig
+
+    cams = default_rig(4).cameras
+    out = []
+    for c in cams:
+        d = dict(id=c.id, width=c.width, height=c.height, fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy,
+                 dist=np.array(dist, float), rvec=c.rvec, tvec=c.tvec)
+        out.append(Camera(**d))
+    return out
+
+
+def test_undistort_rays_matches_reference():
+    rng = np.random.default_rng(0)
+    for cam in _cams() + _cams(dist=(0, 0, 0, 0, 0)):
+        uv = rng.uniform([0, 0], [cam.width, cam.height], (50, 2))
+        xy, d = undistort_rays(cam, uv)
+        xy_r, d_r = undistort_rays_ref(cam, uv)
+        np.testing.assert_allclose(xy, xy_r, atol=1e-12)
+        np.testing.assert_allclose(d, d_r, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    xy, d = undistort_rays(cam, np.zeros((0, 2)))
+    assert xy.shape == (0, 2) and d.shape == (0, 3)
+
+
+def _problem(seed=1, N=40):
+    cams = _cams(dist=(0, 0, 0, 0, 0))
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([-1, -1, 0.1], [1, 1, 1.9], (N, 3))
+    P = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in cams])
+    p = np.einsum("cij,nj->cni", P[:, :, :3], X) + P[:, None, :, 3]
+    xy = p[..., :2] / p[..., 2:3] + rng.normal(0, 2e-4, (len(cams), N, 2))
+    mask = rng.random((len(cams), N)) > 0.3
+    mask[:, :3] = False
+    mask[0, :3] = True  # one view only: NaN
+    xy[1, 5] = np.nan  # NaN observation: not used
+    f = np.array([c.fx for c in cams])
+    return P, xy, mask, f
+
+
+def test_triangulate_kernel_matches_reference():
+    P, xy, mask, _ = _problem()
+    ref = triangulate_nview(P, xy, mask)
+    ok = np.isfinite(xy).all(axis=2) & mask
+    got = triangulate_nview_nb(P, np.ascontiguousarray(xy), np.ascontiguousarray(ok))
+    assert np.array_equal(np.isnan(ref), np.isnan(got))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(got[fin], ref[fin], atol=1e-9)
+
+
+def test_refine_kernel_matches_reference():
+    P, xy, mask, f = _problem(seed=3)
+    X0 = triangulate_nview(P, xy, mask)
+    X0 = X0 + 0.003  # start off the optimum so the iterations matter
+    ref = refine_nview(P, xy, X0, mask, f, iterations=3)
+    got = refine_nview_nb(P, np.ascontiguousarray(xy), X0, mask, f ** 2, 3)
+    assert np.array_equal(np.isnan(ref), np.isnan(got))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(got[fin], ref[fin], atol=1e-7)
