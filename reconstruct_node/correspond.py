@@ -86,6 +86,10 @@ class MatchRules:
     jump_m: float = 0.04  # a point this far from its thread's prediction loses its newest ray
     triple: bool = True  # link lone dots of 3 cameras whose rays meet in one frame
     outlier_px: float = 0.6  # 0 disables leaving out disagreeing rays
+    # two lone segments are linked only when their mean two-ray error over the overlap is
+    # below this (ghost pairs of the 160-degree arc: 0.9-2.8 mm; true pairs at 0.1 px:
+    # 99 % below 0.8 mm); 0 disables (accept_m alone)
+    pair_accept_m: float = 0.0012
 
     @classmethod
     def from_config(cls, sec) -> "MatchRules":
@@ -94,7 +98,8 @@ class MatchRules:
                  "ambiguity_m": "ambiguity_m", "attach_m": "attach_m",
                  "min_overlap_frames": "min_overlap", "match_window": "window",
                  "refine": "refine", "predict_m": "predict_m", "outlier_px": "outlier_px",
-                 "jump_m": "jump_m", "triple_views": "triple"}
+                 "jump_m": "jump_m", "triple_views": "triple",
+                 "pair_accept_m": "pair_accept_m"}
         kw = {f: getattr(sec, k) for k, f in names.items() if hasattr(sec, k)}
         return cls(**kw)
 
@@ -827,6 +832,9 @@ class Grouper:
                     if n >= r.min_overlap:
                         mean[i, j] = emean
                 for i, j in self._safe_pairs(mean):
+                    if r.pair_accept_m > 0 and not mean[i, j] < r.pair_accept_m:
+                        self.counters["pairs_strict"] = self.counters.get("pairs_strict", 0) + 1
+                        continue
                     sa, sb = A[i], B[j]
                     if self._link(sb, self.thread_of[sa], merged) < 0:
                         continue
