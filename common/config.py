@@ -101,6 +101,7 @@ class ReconstructSection:
     segment_accel: bool = True
     segment_slow: bool = True
     interpolate: str = "auto"  # auto | on | off: 2-D tracks to studio time (unsynchronized)
+    pair_accept_m: float = 0.0012  # two lone segments: mean two-ray error below this
     max_backlog: int = 4  # live: frames ready at once beyond this many newest are skipped
 
 

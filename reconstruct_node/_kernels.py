@@ -184,3 +184,38 @@ def warm_up() -> None:
     X = triangulate_nview_nb(P, xy, m)
     refine_nview_nb(P, xy, X, m, np.ones(2), 1)
     _undistort_rays(np.zeros((1, 2)), 1.0, 1.0, 0.0, 0.0, np.full(5, 0.01), np.eye(3), 2)
+    two_ray_error_stats(np.zeros(3), np.eye(3), np.ones(3), np.eye(3)[::-1].copy())
+
+
+@njit(cache=True, error_model="numpy")
+def two_ray_error_stats(o1, d1, o2, d2):
+    """(max, mean) over frames of half the distance between rays ``o1 + s d1[i]``, ``o2 + s d2[i]``.
+
+    Kernel of :func:`reconstruct_node.triangulate.two_ray_error` (the reference)
+    reduced over an overlap window: ``o1, o2 (3,)``, ``d1, d2 (n, 3)`` unit; ``n = 0``
+    gives ``(inf, inf)``.
+    """
+    n = d1.shape[0]
+    if n == 0:
+        return np.inf, np.inf
+    w0, w1, w2 = o2[0] - o1[0], o2[1] - o1[1], o2[2] - o1[2]
+    emax = 0.0
+    esum = 0.0
+    for i in range(n):
+        a0, a1, a2 = d1[i, 0], d1[i, 1], d1[i, 2]
+        b0, b1, b2 = d2[i, 0], d2[i, 1], d2[i, 2]
+        n0 = a1 * b2 - a2 * b1
+        n1 = a2 * b0 - a0 * b2
+        n2 = a0 * b1 - a1 * b0
+        nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        if nn > 1e-12:
+            e = abs(w0 * n0 + w1 * n1 + w2 * n2) / nn
+        else:
+            p = w0 * a0 + w1 * a1 + w2 * a2
+            q0, q1, q2 = w0 - p * a0, w1 - p * a1, w2 - p * a2
+            e = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        e *= 0.5
+        if e > emax or e != e:
+            emax = e
+        esum += e
+    return emax, esum / n

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._kernels import refine_nview_nb, triangulate_nview_nb
+from ._kernels import refine_nview_nb, triangulate_nview_nb, two_ray_error_stats
 from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
 
 
@@ -289,9 +289,9 @@ class Grouper:
         if b < a:
             return np.inf, np.inf, 0
         ca, cb = tab.cam[sa], tab.cam[sb]
-        e = two_ray_error(self.centers[ca], tab.dir_window(sa, a, b),
-                          self.centers[cb], tab.dir_window(sb, a, b))
-        return float(e.max()), float(e.mean()), b - a + 1
+        emax, emean = two_ray_error_stats(self.centers[ca], tab.dir_window(sa, a, b),
+                                          self.centers[cb], tab.dir_window(sb, a, b))
+        return float(emax), float(emean), b - a + 1
 
     def _triangulate(self, xy: np.ndarray, mask: np.ndarray, refine: bool) -> np.ndarray:
         X = _tri(self.Rt, xy, mask)

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from common.camera import Camera
-from reconstruct_node._kernels import (refine_nview_nb, triangulate_nview_nb, undistort_rays,
-                                       undistort_rays_ref)
-from reconstruct_node.triangulate import refine_nview, triangulate_nview
+from reconstruct_node._kernels import (refine_nview_nb, triangulate_nview_nb, two_ray_error_stats,
+                                       undistort_rays, undistort_rays_ref)
+from reconstruct_node.triangulate import refine_nview, triangulate_nview, two_ray_error
 
 
 def _cams(dist=(-0.25, 0.08, 0.001, -0.0015, -0.01)):
@@ -68,3 +69,17 @@ def test_refine_kernel_matches_reference():
     assert np.array_equal(np.isnan(ref), np.isnan(got))
     fin = np.isfinite(ref)
     np.testing.assert_allclose(got[fin], ref[fin], atol=1e-7)
+
+
+def test_two_ray_error_stats_matches_reference():
+    rng = np.random.default_rng(5)
+    o1, o2 = np.array([0.0, -5, 1.5]), np.array([4.0, 3, 2.0])
+    d1 = rng.normal(size=(40, 3))
+    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+    d2 = rng.normal(size=(40, 3))
+    d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
+    d2[7] = d1[7]  # parallel rays: half their separation
+    e = two_ray_error(o1, d1, o2, d2)
+    emax, emean = two_ray_error_stats(o1, d1, o2, d2)
+    assert emax == pytest.approx(e.max(), abs=1e-12) and emean == pytest.approx(e.mean(), abs=1e-12)
+    assert two_ray_error_stats(o1, d1[:0], o2, d2[:0]) == (np.inf, np.inf)
