@@ -140,6 +140,9 @@ def _unlabelled_eval(rec, xyz):
 
 
 def run(quick: bool) -> list[dict]:
+    from ._kernels import warm_up
+
+    warm_up()  # numba: compile / load the cache once, outside the timings
     rows = []
     seconds = 3.0 if quick else 8.0
     # offline, 4 cameras x 18 markers, labelled
