@@ -16,7 +16,6 @@ Frame encodings read from sessions: ``ycrcb8``, ``bgr8``, ``gray8``, ``jpeg``.
 from __future__ import annotations
 
 import csv
-import glob
 import sys
 import time
 from pathlib import Path
@@ -106,36 +105,16 @@ def open_frames(src: str, *, cam: str | None = None, background: bool = False
         if not p.is_dir():
             raise InputError(f"source {src!r}: session {p} is not a directory")
         return _session_frames(p, cam, background)
-    if kind == "video":
-        if not Path(arg).is_file():
-            raise InputError(f"source {src!r}: file {arg} does not exist")
+    if kind in ("video", "images"):
+        # the capture node's readers: the same decoding, skipping and error messages
+        from capture_node.sources import open_source
+
+        source = open_source(src)
 
         def gen():
-            cap = cv2.VideoCapture(arg)
-            if not cap.isOpened():
-                raise InputError(f"source {src!r}: OpenCV cannot open {arg}")
-            try:
-                while True:
-                    ok, img = cap.read()
-                    if not ok:
-                        break
-                    yield to_ycrcb(img)
-            finally:
-                cap.release()
-        return gen()
-    if kind == "images":
-        files = sorted(glob.glob(arg))
-        if not files:
-            raise InputError(f"source {src!r}: no file matches {arg}")
-
-        def gen():
-            for f in files:
-                img = cv2.imread(f, cv2.IMREAD_UNCHANGED)
-                if img is None:
-                    continue
-                if img.ndim == 3 and img.shape[2] == 4:
-                    img = img[..., :3]
-                yield to_ycrcb(img.astype(np.uint8) if img.dtype != np.uint8 else img)
+            with source:
+                for f in source:
+                    yield to_ycrcb(f.color if f.color is not None else f.image)
         return gen()
     raise InputError(f"source {src!r}: unknown kind {kind!r} (replay, video, images)")
 
