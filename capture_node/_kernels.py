@@ -289,13 +289,14 @@ def _erf_from_exp(a, e):
 
 
 @njit(cache=True, inline="always")
-def _profile_model_fast(x0, n, u, s, ev, gv, tv):
+def _profile_model_fast(x0, n, u, s, scr):
     """:func:`_profile_model` with two exponentials instead of n+1 exponentials and n+1 erf.
 
     The edges are equally spaced, ``a_k = a_0 + k h`` (h = 1 / (sqrt(2) s)), so
     ``exp(-a_{k+1}^2) = exp(-a_k^2) E_k`` with ``E_k = exp(-2 a_k h - h^2)`` and
     ``E_{k+1} = E_k exp(-2 h^2)``; erf from the same exponential (:func:`_erf_from_exp`).
-    Agrees with :func:`_profile_model` to ~2e-7 (erf) and ~1e-14 relative (Gaussian).
+    Rows 5, 6, 7 of ``scr`` get erf, Gaussian and offset (2-D indexing: no
+    array views, hence no reference counting, in the per-dot code).  Agrees with :func:`_profile_model` to ~2e-7 (erf) and ~1e-14 relative (Gaussian).
     """
     h = 1.0 / (math.sqrt(2.0) * s)
     c = 1.0 / math.sqrt(2.0 * math.pi) / s
@@ -305,9 +306,9 @@ def _profile_model_fast(x0, n, u, s, ev, gv, tv):
     step = math.exp(-2.0 * a * h - h * h)
     q = math.exp(-2.0 * h * h)
     for k in range(n + 1):
-        ev[k] = _erf_from_exp(a, e)
-        gv[k] = c * e
-        tv[k] = t0 + k
+        scr[5, k] = _erf_from_exp(a, e)
+        scr[6, k] = c * e
+        scr[7, k] = t0 + k
         e *= step
         step *= q
         a += h
@@ -347,8 +348,8 @@ _PROFILE_TAB = _make_profile_table()
 
 
 @njit(cache=True, inline="always")
-def _profile_jac(x0, n, u, s, gg, dd, ss, ev, gv, tv):
-    """Pixel-integrated unit Gaussian g, dg/du, dg/ds at pixels x0 .. x0+n-1 into gg, dd, ss."""
+def _profile_jac(x0, n, u, s, scr):
+    """Pixel-integrated unit Gaussian g, dg/du, dg/ds at pixels x0 .. x0+n-1 into rows 2, 3, 4 of scr."""
     phi = u - x0
     if s == PROFILE_S0 and n == 2 * MARGINAL_RADIUS + 1 and (
             MARGINAL_RADIUS - 1.0 <= phi <= MARGINAL_RADIUS + 1.0):
@@ -360,40 +361,34 @@ def _profile_jac(x0, n, u, s, gg, dd, ss, ev, gv, tv):
         f = q - k
         f0 = 1.0 - f
         for i in range(n):
-            gg[i] = f0 * tab[k, 0, i] + f * tab[k + 1, 0, i]
-            dd[i] = f0 * tab[k, 1, i] + f * tab[k + 1, 1, i]
-            ss[i] = f0 * tab[k, 2, i] + f * tab[k + 1, 2, i]
+            scr[2, i] = f0 * tab[k, 0, i] + f * tab[k + 1, 0, i]
+            scr[3, i] = f0 * tab[k, 1, i] + f * tab[k + 1, 1, i]
+            scr[4, i] = f0 * tab[k, 2, i] + f * tab[k + 1, 2, i]
         return
-    _profile_model_fast(x0, n, u, s, ev, gv, tv)
+    _profile_model_fast(x0, n, u, s, scr)
     rs = 1.0 / s
     for i in range(n):
-        gg[i] = 0.5 * (ev[i + 1] - ev[i])
-        dd[i] = -(gv[i + 1] - gv[i])
-        ss[i] = -(gv[i + 1] * tv[i + 1] - gv[i] * tv[i]) * rs
+        scr[2, i] = 0.5 * (scr[5, i + 1] - scr[5, i])
+        scr[3, i] = -(scr[6, i + 1] - scr[6, i])
+        scr[4, i] = -(scr[6, i + 1] * scr[7, i + 1] - scr[6, i] * scr[7, i]) * rs
 
 
 @njit(cache=True, inline="always")
-def _fit_profile(p, x0, n, u0, var0, gain, scr):
+def _fit_profile(pr, x0, n, u0, var0, gain, scr):
     """Weighted Gauss-Newton fit of A * pixel-integrated Gaussian(u, s) to a 1-D profile.
 
-    ``p[:n]`` are background-subtracted marginal sums at pixels ``x0 .. x0+n-1``; ``var0`` the
+    ``scr[pr, :n]`` are background-subtracted marginal sums at pixels ``x0 .. x0+n-1``; ``var0`` the
     variance of an element without signal; ``scr`` (>= 8, >= n+1) scratch rows 2..7.
     Returns u (``u0`` when the fit fails).
     """
-    gg = scr[2]
-    dd = scr[3]
-    ss = scr[4]
-    ev = scr[5]
-    gv = scr[6]
-    tv = scr[7]
     u = u0
     s = PROFILE_S0
-    _profile_jac(x0, n, u, s, gg, dd, ss, ev, gv, tv)
+    _profile_jac(x0, n, u, s, scr)
     num = 0.0
     den = 0.0
     for i in range(n):
-        g = gg[i]
-        num += g * p[i]
+        g = scr[2, i]
+        num += g * scr[pr, i]
         den += g * g
     if not num > 0.0:
         return u0
@@ -401,18 +396,18 @@ def _fit_profile(p, x0, n, u0, var0, gain, scr):
     rg = 1.0 / gain
     for it in range(MARGINAL_ITERS):
         if it > 0:
-            _profile_jac(x0, n, u, s, gg, dd, ss, ev, gv, tv)
+            _profile_jac(x0, n, u, s, scr)
         # normal equations in scalars (no scratch-array traffic)
         a00 = a01 = a02 = a11 = a12 = a22 = 0.0
         b0 = b1 = b2 = 0.0
         for i in range(n):
-            g = gg[i]
+            g = scr[2, i]
             m = A * g
             w = 1.0 / (var0 + (m if m > 0.0 else 0.0) * rg)
-            r = p[i] - m
-            j0 = A * dd[i]
+            r = scr[pr, i] - m
+            j0 = A * scr[3, i]
             j1 = g
-            j2 = A * ss[i]
+            j2 = A * scr[4, i]
             wj0 = w * j0
             wj1 = w * j1
             wj2 = w * j2
@@ -458,37 +453,36 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
     nx = x1 - x0 + 1
     ny = y1 - y0 + 1
     # scratch rows (no allocation per dot): profiles, then erf / Gaussian / offset at the edges
-    px = scr[0]
-    py = scr[1]
     if bg.shape[0] == 1:
         # scalar background: integer sums of the raw block, background subtracted once
         b0 = bg[0, 0]
         for i in range(nx):
-            px[i] = 0.0
+            scr[0, i] = 0.0
         for j in range(ny):
-            row = img[y0 + j]
             rsum = 0
             for i in range(nx):
-                q = np.int64(row[x0 + i])
+                q = np.int64(img[y0 + j, x0 + i])
                 rsum += q
-                px[i] += q
-            py[j] = rsum - nx * b0
+                scr[0, i] += q
+            scr[1, j] = rsum - nx * b0
         for i in range(nx):
-            px[i] -= ny * b0
+            scr[0, i] -= ny * b0
         bmean = b0
     else:
-        px[:] = 0.0
-        py[:] = 0.0
+        for i in range(nx):
+            scr[0, i] = 0.0
+        for j in range(ny):
+            scr[1, j] = 0.0
         bsum = 0.0
         for j in range(ny):
             for i in range(nx):
                 val = float(img[y0 + j, x0 + i]) - _bg_at(bg, y0 + j, x0 + i)
-                px[i] += val
-                py[j] += val
+                scr[0, i] += val
+                scr[1, j] += val
                 bsum += _bg_at(bg, y0 + j, x0 + i)
         bmean = bsum / (nx * ny)
-    u = _fit_profile(px, x0, nx, u0, ny * (read_var + bmean / gain), gain, scr)
-    v = _fit_profile(py, y0, ny, v0, nx * (read_var + bmean / gain), gain, scr)
+    u = _fit_profile(0, x0, nx, u0, ny * (read_var + bmean / gain), gain, scr)
+    v = _fit_profile(1, y0, ny, v0, nx * (read_var + bmean / gain), gain, scr)
     return u, v
 
 
@@ -581,15 +575,15 @@ def _B_span(img, brow, sl, r, xa, xb, H, W):
     """
     rm = r - 1 if r > 0 else 0
     rp = r + 1 if r < H - 1 else H - 1
-    a = img[rm]
-    b = img[r]
-    c = img[rp]
     lo = max(xa, 1)
     hi = min(xb, W - 2)
-    for x in range(lo, hi + 1):
-        brow[sl, x] = (np.int32(a[x - 1]) + 2 * np.int32(a[x]) + np.int32(a[x + 1])
-                       + 2 * (np.int32(b[x - 1]) + 2 * np.int32(b[x]) + np.int32(b[x + 1]))
-                       + np.int32(c[x - 1]) + 2 * np.int32(c[x]) + np.int32(c[x + 1]))
+    for x in range(lo, hi + 1):  # 2-D indexing: no row views (no reference counting)
+        brow[sl, x] = (np.int32(img[rm, x - 1]) + 2 * np.int32(img[rm, x])
+                       + np.int32(img[rm, x + 1])
+                       + 2 * (np.int32(img[r, x - 1]) + 2 * np.int32(img[r, x])
+                              + np.int32(img[r, x + 1]))
+                       + np.int32(img[rp, x - 1]) + 2 * np.int32(img[rp, x])
+                       + np.int32(img[rp, x + 1]))
     if xa < lo:
         brow[sl, xa] = _blur_at(img, r, xa, H, W)
     if xb > hi:
@@ -650,6 +644,82 @@ def _scan_row(row, words, y, use_words, rt, KW, runs, slot, W):
                         runs[slot, n, 0] = x
                         runs[slot, n, 1] = x
                         n += 1
+    return n
+
+
+#: rows per strip of the word path's first pass
+STRIP_ROWS = 8
+
+
+@njit(cache=True, inline="always")
+def _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw):
+    """Indices of the uint64 words (8-pixel groups) holding a hot byte in rows [y0, y1).
+
+    The column maxima of the strip's rows go into ``acc8`` (a vectorised byte maximum: this is
+    the one read of the frame), ``accw`` being its uint64 view; its words are SWAR-tested and
+    the hot ones listed.  Returns their number.
+    """
+    M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+    M8 = np.uint64(0x8080808080808080)
+    W = acc8.shape[0]
+    if y1 - y0 == 8:  # == STRIP_ROWS: one fused pass, 8 loads and 1 store per vector
+        r0 = img[y0]
+        r1 = img[y0 + 1]
+        r2 = img[y0 + 2]
+        r3 = img[y0 + 3]
+        r4 = img[y0 + 4]
+        r5 = img[y0 + 5]
+        r6 = img[y0 + 6]
+        r7 = img[y0 + 7]
+        for x in range(W):
+            acc8[x] = max(max(max(r0[x], r1[x]), max(r2[x], r3[x])),
+                          max(max(r4[x], r5[x]), max(r6[x], r7[x])))
+    else:
+        row = img[y0]
+        for x in range(W):
+            acc8[x] = row[x]
+        for y in range(y0 + 1, y1):
+            row = img[y]
+            for x in range(W):
+                acc8[x] = max(acc8[x], row[x])
+    nw = accw.shape[0]
+    anyh = np.uint64(0)
+    for iw in range(nw):  # vectorised OR-reduction: most strips of a mocap frame are cold
+        w = accw[iw]
+        anyh |= (w | ((w & M7) + KW)) & M8
+    n = 0
+    if anyh == 0:
+        return n
+    for iw in range(nw):  # a well-predicted branch (hot words are few)
+        w = accw[iw]
+        if ((w | ((w & M7) + KW)) & M8) != 0:
+            hotw[n] = iw
+            n += 1
+    return n
+
+
+@njit(cache=True, inline="always")
+def _scan_row_words(words, y, KW, hotw, nhot, runs, slot):
+    """:func:`_scan_row` (word path) restricted to the strip's hot words: same runs."""
+    M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+    M8 = np.uint64(0x8080808080808080)
+    GATHER = np.uint64(0x0102040810204080)
+    n = 0
+    for k in range(nhot):
+        iw = hotw[k]
+        w = words[y, iw]
+        h = (w | ((w & M7) + KW)) & M8
+        if h == 0:
+            continue
+        mb = ((h >> np.uint64(7)) * GATHER) >> np.uint64(56)
+        xa = iw * 8 + _FIRST_BIT[mb]
+        xb = iw * 8 + _LAST_BIT[mb]
+        if n > 0 and xa <= runs[slot, n - 1, 1] + 3:
+            runs[slot, n - 1, 1] = xb
+        else:
+            runs[slot, n, 0] = xa
+            runs[slot, n, 1] = xb
+            n += 1
     return n
 
 
@@ -729,10 +799,21 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     scr = np.empty((8, 2 * MARGINAL_RADIUS + 2))
     n_found = 0
     n_rej = 0
+    nw = W // 8 if use_words else 1
+    acc8 = np.empty(8 * nw, np.uint8)
+    accw = acc8.view(np.uint64)
+    hotw = np.empty(nw, np.int64)
+    nhot = 0
     for r in range(H + 1):
         # scan row r (hot runs), then test the candidates of row y = r - 1
         if r < H:
-            nruns[r % 3] = _scan_row(img[r], words, r, use_words, rt, KW, runs, r % 3, W)
+            if use_words:
+                if r % STRIP_ROWS == 0:
+                    nhot = _strip_hot_words(img, r, min(r + STRIP_ROWS, H), KW, acc8, accw,
+                                            hotw)
+                nruns[r % 3] = _scan_row_words(words, r, KW, hotw, nhot, runs, r % 3)
+            else:
+                nruns[r % 3] = _scan_row(img[r], words, r, use_words, rt, KW, runs, r % 3, W)
         y = r - 1
         if y < 1 or y > H - 2:
             continue

@@ -162,7 +162,7 @@ def test_profile_jacobian_table_and_fast_model_match_exact():
     for phi, s in [(p, K.PROFILE_S0) for p in rng.uniform(2.0, 4.0, 40)] + [
             (2.0, K.PROFILE_S0), (4.0, K.PROFILE_S0), (1.5, K.PROFILE_S0), (3.3, 0.9), (2.7, 1.7)]:
         x0 = 17
-        K._profile_jac(x0, n, x0 + phi, s, scr[2], scr[3], scr[4], scr[5], scr[6], scr[7])
+        K._profile_jac(x0, n, x0 + phi, s, scr)
         g, du, ds = _int_gauss_ref(x0 + np.arange(n, dtype=np.float64), x0 + phi, s)
         np.testing.assert_allclose(scr[2, :n], g, atol=1e-6)
         np.testing.assert_allclose(scr[3, :n], du, atol=2e-6)
