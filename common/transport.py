@@ -140,11 +140,6 @@ class Subscriber:
         self.close()
 
 
-def wait_for_subscribers(pub: Publisher, delay_s: float = 0.3) -> None:
-    """Give connecting subscribers time to join (ZeroMQ's 'slow joiner')."""
-    time.sleep(delay_s)
-
-
 class Heartbeat:
     """Counters of a node and its 1 Hz ``status/<node>`` message.
 
