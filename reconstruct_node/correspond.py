@@ -751,26 +751,34 @@ class Grouper:
             ij = np.argwhere(e < r.ambiguity_m)
             if not len(ij):
                 continue
-            n = len(ij) * len(Cc)
+            nc = len(Cc)
+            n = len(ij) * nc
             xy_ = np.full((self.C, n, 2), np.nan)
             dv = np.full((self.C, n, 3), np.nan)
-            tri = []
-            for q, (i, j) in enumerate(ij):
-                for k, sc in enumerate(Cc):
-                    m = q * len(Cc) + k
-                    for c, s_ in ((ca, A[i]), (cb, B[j]), (cc, sc)):
-                        xy_[c, m] = self._xy_of(s_, where)
-                        dv[c, m] = dirs[c][where[s_][1]]
-                    tri.append((A[i], B[j], sc))
+            # candidate m = q * nc + k: pair ij[q] of cameras ca, cb with lone dot k of cc
+            ka = np.array([where[s_][1] for s_ in A])[ij[:, 0]]
+            kb = np.array([where[s_][1] for s_ in B])[ij[:, 1]]
+            kc = np.array([where[s_][1] for s_ in Cc])
+            xy_[ca] = np.repeat(self._cur_xy[ca][ka], nc, axis=0)
+            xy_[cb] = np.repeat(self._cur_xy[cb][kb], nc, axis=0)
+            xy_[cc] = np.tile(self._cur_xy[cc][kc], (len(ij), 1))
+            dv[ca] = np.repeat(dirs[ca][ka], nc, axis=0)
+            dv[cb] = np.repeat(dirs[cb][kb], nc, axis=0)
+            dv[cc] = np.tile(dirs[cc][kc], (len(ij), 1))
+
+            def tri_of(m, ij=ij, A=A, B=B, Cc=Cc, nc=nc):
+                i, j = ij[m // nc]
+                return (A[i], B[j], Cc[m % nc])
             X = _tri(self.Rt, xy_)
             dm = np.nanmax(point_ray_distance(self.centers[:, None, :], dv, X[None]), axis=0)
             depth = np.einsum("cj,nj->cn", self.Rt[[ca, cb, cc], 2, :3], X) \
                 + self.Rt[[ca, cb, cc], 2, 3][:, None]
             front = (depth > 0).all(axis=0)
             for m in np.flatnonzero(front & (dm < r.ambiguity_m)):
-                loose.append(tri[m])
+                tr = tri_of(int(m))
+                loose.append(tr)
                 if dm[m] < r.attach_m:
-                    found.append((float(dm[m]), tri[m]))
+                    found.append((float(dm[m]), tr))
         if not found:
             return False
         uses: dict[int, int] = {}
