@@ -58,7 +58,9 @@ def _json_default(o):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lumocap", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="lumocap", description="lumocap: optical motion capture, arm tracking and motion "
+        "synthesis on a studio of capture, reconstruct, tracker and synth nodes (SPEC §2).")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
