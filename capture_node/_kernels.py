@@ -1,12 +1,17 @@
 """numba kernels of the dot detector (thesis B.2.2); the public wrapper is :mod:`capture_node.detect`.
 
-One fused pass over the frame, row by row.  Each row's maximum (a vectorised reduction: the memory
-floor) is compared with a *raw* threshold ``raw_thr = floor(min(background) + threshold)``; in a
-row that exceeds it, the 8-pixel groups holding a hot pixel are found with a SWAR test on uint64
-words.  A blurred value ``B = ([1 2 1]^T [1 2 1] / 16) * I`` above ``bg + threshold`` needs a raw
-pixel of its 3x3 block above that level, so only the columns of hot groups (dilated by one pixel)
-in the row and its two neighbours can hold a dot: their blurred values are computed (branch-free,
-vectorised) into a 3-row span buffer and tested, the rest of the frame is read once and never blurred.
+One fused pass over the frame, by strips of STRIP_ROWS rows.  A blurred value
+``B = ([1 2 1]^T [1 2 1] / 16) * I`` above ``bg + threshold`` needs a raw pixel of its 3x3 block
+above the *raw* threshold ``raw_thr = floor(min(background) + threshold)``.  For uint8 frames of
+a width divisible by 8 (the word path) the column maxima of a strip's rows are taken in one
+vectorised byte-maximum loop (the one read of the frame: the memory floor) and its 8-pixel groups
+holding a hot byte found with a SWAR test on uint64 words; each row of a hot strip is then
+SWAR-tested only in those words.  Other frames take the row path (each row's maximum, then a
+SWAR or per-pixel scan of the hot rows); both give the same runs of hot columns.  Only the
+columns of hot runs (dilated by one pixel) in a row and its two neighbours can hold a dot: their
+blurred values are computed (branch-free, vectorised) into a span buffer and tested, the rest of
+the frame is read once and never blurred.  Helpers are inlined and index scratch arrays in 2-D
+(numba reference-counts array views and arguments of non-inlined calls: atomics per dot).
 
 Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
 deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
@@ -239,40 +244,6 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, H, W):
     return u, v
 
 
-@njit(cache=True)
-def _solve3(a, b):
-    """Solution of the 3x3 system a x = b (Cramer's rule); (ok, x0, x1, x2)."""
-    det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
-           - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-           + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
-    if not abs(det) > 1e-300:
-        return False, 0.0, 0.0, 0.0
-    x0 = (b[0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
-          - a[0, 1] * (b[1] * a[2, 2] - a[1, 2] * b[2])
-          + a[0, 2] * (b[1] * a[2, 1] - a[1, 1] * b[2])) / det
-    x1 = (a[0, 0] * (b[1] * a[2, 2] - a[1, 2] * b[2])
-          - b[0] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-          + a[0, 2] * (a[1, 0] * b[2] - b[1] * a[2, 0])) / det
-    x2 = (a[0, 0] * (a[1, 1] * b[2] - b[1] * a[2, 1])
-          - a[0, 1] * (a[1, 0] * b[2] - b[1] * a[2, 0])
-          + b[0] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0])) / det
-    return True, x0, x1, x2
-
-
-@njit(cache=True)
-def _profile_model(x0, n, u, s, ev, gv, tv):
-    """erf, Gaussian and offset at the n+1 pixel edges x0-0.5 .. x0+n-0.5 (shared by the
-    neighbouring pixels: half the transcendental calls of a per-pixel evaluation)."""
-    r2s = 1.0 / (math.sqrt(2.0) * s)
-    c = 1.0 / math.sqrt(2.0 * math.pi) / s
-    for k in range(n + 1):
-        t = x0 + k - 0.5 - u
-        a = t * r2s
-        ev[k] = math.erf(a)
-        gv[k] = c * math.exp(-a * a)
-        tv[k] = t
-
-
 # Abramowitz & Stegun 7.1.26: erf(x) = 1 - t P(t) exp(-x^2), t = 1 / (1 + p x), x >= 0,
 # |error| <= 1.5e-7; with exp(-x^2) already known it costs one division and a polynomial
 _AS_P = 0.3275911
@@ -290,13 +261,15 @@ def _erf_from_exp(a, e):
 
 @njit(cache=True, inline="always")
 def _profile_model_fast(x0, n, u, s, scr):
-    """:func:`_profile_model` with two exponentials instead of n+1 exponentials and n+1 erf.
+    """erf, Gaussian and offset at the n+1 pixel edges x0-0.5 .. x0+n-0.5 of a profile, with two
+    exponentials instead of n+1 exponentials and n+1 erf.
 
     The edges are equally spaced, ``a_k = a_0 + k h`` (h = 1 / (sqrt(2) s)), so
     ``exp(-a_{k+1}^2) = exp(-a_k^2) E_k`` with ``E_k = exp(-2 a_k h - h^2)`` and
     ``E_{k+1} = E_k exp(-2 h^2)``; erf from the same exponential (:func:`_erf_from_exp`).
-    Rows 5, 6, 7 of ``scr`` get erf, Gaussian and offset (2-D indexing: no
-    array views, hence no reference counting, in the per-dot code).  Agrees with :func:`_profile_model` to ~2e-7 (erf) and ~1e-14 relative (Gaussian).
+    Rows 5, 6, 7 of ``scr`` get erf, Gaussian and offset (2-D indexing: no array views, hence
+    no reference counting, in the per-dot code).  Agrees with ``math.erf`` / ``math.exp`` to
+    ~2e-7 (erf) and ~1e-14 relative (Gaussian).
     """
     h = 1.0 / (math.sqrt(2.0) * s)
     c = 1.0 / math.sqrt(2.0 * math.pi) / s

@@ -167,3 +167,20 @@ def test_profile_jacobian_table_and_fast_model_match_exact():
         np.testing.assert_allclose(scr[2, :n], g, atol=1e-6)
         np.testing.assert_allclose(scr[3, :n], du, atol=2e-6)
         np.testing.assert_allclose(scr[4, :n], ds, atol=2e-6)
+
+
+@pytest.mark.parametrize("thr", [6.0, 20.0, 130.0])
+def test_strip_word_path_matches_reference(thr):
+    """Word path (uint8, width % 8 == 0; strips of 8 rows, a partial last strip, spots across
+    strip boundaries and at the left/right edges) and, for thr >= 127 DN, the row path."""
+    rng = np.random.default_rng(21)
+    H, W = 123, 160
+    img, uv, _ = spots.render((H, W), 30, rng)
+    img[7:10, 0:3] = 200  # across a strip boundary, at the left edge
+    img[64:66, W - 2:] = 180  # at the right edge
+    d = Detector(W, H, threshold=thr, background=8.0)
+    got = d.detect(img)
+    ref, over, rej = detect_reference(img, thr, 8.0, return_counts=True)
+    assert got.shape == ref.shape and (thr > 100 or len(ref) >= 25)
+    np.testing.assert_allclose(got, ref, atol=2e-4)
+    assert d.last_rejected == rej
