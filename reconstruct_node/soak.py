@@ -24,6 +24,18 @@ from pathlib import Path
 import numpy as np
 
 
+def _status(payload: bytes) -> dict:
+    """A validated ``status`` message with its extra keys (frames, skipped, lost, ...)."""
+    import msgpack
+
+    from common.messages import decode
+
+    m = dict(decode(payload, "status"))
+    extra = msgpack.unpackb(payload, raw=False)
+    m.update({k: v for k, v in extra.items() if k not in m})
+    return m
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -69,7 +81,7 @@ def main(argv=None) -> int:
         while status is None and time.monotonic() < t_end:
             got = sub.recv(200)
             if got and got[0].startswith("status/"):
-                status = decode(got[1], "status")
+                status = _status(got[1])
             if proc.poll() is not None:
                 raise SystemExit("reconstruct-node exited")
         time.sleep(0.3)
@@ -88,7 +100,7 @@ def main(argv=None) -> int:
                         lat.append(m["latency_ns"] / 1e6)
                         recv_t.append(time.monotonic() - t0)
                     else:
-                        status = decode(got[1], "status")
+                        status = _status(got[1])
                     continue
                 if time.monotonic() >= target:
                     break
@@ -116,7 +128,7 @@ def main(argv=None) -> int:
                 lat.append(decode(got[1], "markers")["latency_ns"] / 1e6)
                 recv_t.append(time.monotonic() - t0)
             else:
-                status = decode(got[1], "status")
+                status = _status(got[1])
     finally:
         proc.terminate()
         try:
