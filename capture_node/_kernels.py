@@ -10,8 +10,9 @@ SWAR-tested only in those words.  Other frames take the row path (each row's max
 SWAR or per-pixel scan of the hot rows); both give the same runs of hot columns.  Only the
 columns of hot runs (dilated by one pixel) in a row and its two neighbours can hold a dot: their
 blurred values are computed (branch-free, vectorised) into a span buffer and tested, the rest of
-the frame is read once and never blurred.  Helpers are inlined and index scratch arrays in 2-D
-(numba reference-counts array views and arguments of non-inlined calls: atomics per dot).
+the frame is read once and never blurred.  The per-dot helpers index their scratch arrays in 2-D
+instead of taking row views (numba reference-counts every view with atomics: they were most of
+the per-dot time); the scan helpers are inlined.
 
 Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
 deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
@@ -70,7 +71,7 @@ def _bg_at(bg, y, x):
     return bg[y, x]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _half_width(img, yc, xc, dy, dx, half16, max_r, H, W):
     """Distance (in steps) from the centre to the half-maximum crossing along (dy, dx)."""
     prev = float(_blur_at(img, yc, xc, H, W))
@@ -86,7 +87,7 @@ def _half_width(img, yc, xc, dy, dx, half16, max_r, H, W):
     return float(max_r + 1)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, H, W):
     half16 = bg16 + 0.5 * peak16
     max_r = int(math.ceil(max_width)) + 1
@@ -114,7 +115,7 @@ def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, H, W):
     return True
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _paraboloid(f):
     """Peak of the least-squares quadratic on a 3x3 block f[dy+1, dx+1]."""
     sx = 0.0
@@ -146,7 +147,7 @@ def _paraboloid(f):
     return x, y
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _logpar(lm, l0, lp):
     den = lm - 2.0 * l0 + lp
     if den >= 0.0:
@@ -154,7 +155,7 @@ def _logpar(lm, l0, lp):
     return 0.5 * (lm - lp) / den
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _clampoff(d):
     if d > 1.0:
         return 1.0
@@ -251,7 +252,7 @@ _AS_A1, _AS_A2, _AS_A3, _AS_A4, _AS_A5 = (0.254829592, -0.284496736, 1.421413741
                                           1.061405429)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _erf_from_exp(a, e):
     """erf(a) given e = exp(-a^2) (Abramowitz & Stegun 7.1.26, |error| <= 1.5e-7)."""
     t = 1.0 / (1.0 + _AS_P * abs(a))
@@ -259,7 +260,7 @@ def _erf_from_exp(a, e):
     return math.copysign(y, a)  # branch-free: the sign changes inside every profile
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _profile_model_fast(x0, n, u, s, scr):
     """erf, Gaussian and offset at the n+1 pixel edges x0-0.5 .. x0+n-0.5 of a profile, with two
     exponentials instead of n+1 exponentials and n+1 erf.
@@ -320,7 +321,7 @@ def _make_profile_table():
 _PROFILE_TAB = _make_profile_table()
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _profile_jac(x0, n, u, s, scr):
     """Pixel-integrated unit Gaussian g, dg/du, dg/ds at pixels x0 .. x0+n-1 into rows 2, 3, 4 of scr."""
     phi = u - x0
@@ -346,7 +347,7 @@ def _profile_jac(x0, n, u, s, scr):
         scr[4, i] = -(scr[6, i + 1] * scr[7, i + 1] - scr[6, i] * scr[7, i]) * rs
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _fit_profile(pr, x0, n, u0, var0, gain, scr):
     """Weighted Gauss-Newton fit of A * pixel-integrated Gaussian(u, s) to a 1-D profile.
 
@@ -411,7 +412,7 @@ def _fit_profile(pr, x0, n, u0, var0, gain, scr):
     return u
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
     """Position from Gauss-Newton fits to the row and column sums of the raw 7x7 block.
 
@@ -459,7 +460,7 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
     return u, v
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, a, scr, H, W):
     for j in range(3):
         for i in range(3):
@@ -563,7 +564,7 @@ def _B_span(img, brow, sl, r, xa, xb, H, W):
         brow[sl, xb] = _blur_at(img, r, xb, H, W)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _scan_row(row, words, y, use_words, rt, KW, runs, slot, W):
     """Runs [xa, xb] of hot columns (> rt) of row y into runs[slot]; returns their number.
 
