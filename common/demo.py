@@ -24,7 +24,6 @@ status is 1 when any implemented stage failed.
 """
 from __future__ import annotations
 
-import argparse
 import base64
 import io
 import json
@@ -229,7 +228,7 @@ def _wait_status(endpoint: str, node: str, timeout_s: float) -> bool:
     return False
 
 
-def _collect_status(endpoints: list[str], seconds: float, want: set[str]) -> dict[str, dict]:
+def _collect_status(endpoints: list[str], seconds: float) -> dict[str, dict]:
     """Listen to every status/ stream for ``seconds``; the last message of each node."""
     from .messages import MessageError, decode
     from .transport import Subscriber
@@ -386,7 +385,7 @@ def run(args) -> dict:
             st["live_seconds"] = args.seconds
             st["epoch_ns"] = epoch_ns
             listen_s = (epoch_ns - time.time_ns()) * 1e-9 + args.seconds + 1.0
-            nodes = _collect_status(endpoints, listen_s, set())
+            nodes = _collect_status(endpoints, listen_s)
             report["nodes"] = nodes
             st["died_early"] = procs.dead()
     finally:
@@ -467,6 +466,7 @@ def _write_html(out: Path, report: dict) -> None:
     import html
 
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -481,8 +481,7 @@ def _write_html(out: Path, report: dict) -> None:
         names = sorted(nodes)
         ax[0].barh(names, [nodes[n]["rate_hz"] for n in names])
         ax[0].set_xlabel("rate (Hz)")
-        ax[1].barh(names, [nodes[n]["latency_p99_ms"] if nodes[n]["latency_p99_ms"] == nodes[n]["latency_p99_ms"] else 0
-                           for n in names])
+        ax[1].barh(names, [np.nan_to_num(nodes[n]["latency_p99_ms"]) for n in names])
         ax[1].set_xlabel("latency p99 (ms)")
         parts.append("<h2>Nodes</h2>" + _fig_to_img(fig))
         plt.close(fig)
@@ -493,7 +492,7 @@ def _write_html(out: Path, report: dict) -> None:
         if c3d.exists():
             md = read_markers(c3d)
             fig, ax = plt.subplots(figsize=(8, 4))
-            t = (md.first_frame + __import__("numpy").arange(len(md.xyz_m))) / md.rate_hz
+            t = (md.first_frame + np.arange(len(md.xyz_m))) / md.rate_hz
             for j, lab in enumerate(md.labels[:18]):
                 ax.plot(t, md.xyz_m[:, j, 2], lw=0.8, label=lab)
             ax.set_xlabel("time (s)")

@@ -17,7 +17,7 @@ import os
 import shutil
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -244,7 +244,7 @@ class SessionReader:
                     rec = unpacker.unpack()
                 except msgpack.OutOfData:
                     break
-                except (msgpack.FormatError, msgpack.StackError, ValueError) as e:
+                except (msgpack.FormatError, msgpack.StackError, ValueError):
                     # garbage in the middle of a stream: nothing after it can be framed
                     bad += 1
                     break

@@ -95,8 +95,6 @@ def _session_frames(path: Path, cam: str | None, background: bool) -> Iterator[n
 def open_frames(src: str, *, cam: str | None = None, background: bool = False
                 ) -> Iterator[np.ndarray]:
     """Iterator of YCrCb frames (H, W, 3) uint8 of a source string (see module docstring)."""
-    import cv2
-
     kind, _, arg = src.partition(":")
     if not arg:
         raise InputError(f"source {src!r}: expected replay:SESSION, video:PATH or images:GLOB")
