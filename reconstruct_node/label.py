@@ -16,7 +16,10 @@ the same label.  Labelling therefore decides, for each thread, which of the
   recording that starts mid-walk is labelled this way; ``start_pose``
   (``standing``, ``t-pose``) adds the pose's own prior;
 * **statistics**: the mean and standard deviation of the 3-D distance between
-  every two labelled markers, accumulated over the frames labelled so far;
+  every two labelled markers, accumulated over the frames labelled so far; a
+  pair seen fewer than ``min_samples`` times uses the statistics of its
+  mirror image (``LTOE``–``LANK`` those of ``RTOE``–``RANK``), so a marker
+  hidden early in the take can still be told from its mirror label;
 * **new threads** (after occlusions) get the free label — a label whose
   thread is not present — of best fit: the mean squared z-score of the
   distances to the present labelled markers, over the most rigid partners
@@ -65,6 +68,10 @@ RIGID = [("FHEAD", "LHEAD"), ("FHEAD", "RHEAD"), ("LHEAD", "RHEAD"),
          ("LANK", "LTOE"), ("RANK", "RTOE")]
 LR_PAIRS = [(MI["L" + n], MI["R" + n]) for n in
             ("HEAD", "SHO", "ELB", "WRI", "HIP", "KNE", "ANK", "TOE")]
+#: mirror image of each label (left <-> right, midline markers onto themselves)
+MIRROR = np.arange(M)
+for _a, _b in LR_PAIRS:
+    MIRROR[_a], MIRROR[_b] = _b, _a
 
 
 @dataclass(frozen=True)
@@ -292,12 +299,18 @@ class Labeller:
             return out
         d = np.linalg.norm(xyz_u[:, None] - xyz[None], axis=2)  # (U, K)
         for j, L in enumerate(cand):
-            ok = st.n[L, lab] >= r.min_samples
+            # a pair seen too rarely borrows the statistics of its mirror image (the body is
+            # left/right symmetric): a marker hidden early in the take (few samples) can still
+            # be told from its mirror label when its thread comes back
+            own = st.n[L, lab] >= r.min_samples
+            mir = ~own & (st.n[MIRROR[L], MIRROR[lab]] >= r.min_samples)
+            ok = own | mir
             if not ok.any():
                 continue
-            s = sd[L, lab][ok]
+            m_ = np.where(own, mu[L, lab], mu[MIRROR[L], MIRROR[lab]])[ok]
+            s = np.where(own, sd[L, lab], sd[MIRROR[L], MIRROR[lab]])[ok]
             pick = np.argsort(s)[:r.partners]
-            z = (d[:, ok][:, pick] - mu[L, lab][ok][pick]) / s[pick]
+            z = (d[:, ok][:, pick] - m_[pick]) / s[pick]
             out[:, j] = (z * z).mean(axis=1)
         return out
 

@@ -148,6 +148,61 @@ def test_new_thread_after_occlusion_gets_its_label():
     assert out[MARKERS.index("LKNE")] == MARKERS.index("LKNE")
 
 
+
+def test_marker_hidden_early_is_not_taken_for_its_mirror():
+    """Issue 5 (CMU 07_01): LTOE hidden after 5 frames has too few samples of its own.
+
+    Its new thread must get LTOE (from the mirrored RTOE statistics), and must not
+    take RTOE's label when the right toe is hidden in turn.
+    """
+    walk = synthetic_walk(3.0)
+    lab = Labeller(LabelRules())
+    tids = np.arange(18)
+    lt, rt = MARKERS.index("LTOE"), MARKERS.index("RTOE")
+    for t in range(5):
+        lab.step(t, tids, walk[t])
+    keep = np.array([i for i in range(18) if i != lt])
+    for t in range(5, 40):
+        lab.step(t, tids[keep], walk[t][keep])
+    t2 = tids.copy()
+    t2[lt] = 99  # the left toe comes back as a new thread
+    for t in range(40, 50):
+        out = lab.step(t, t2, walk[t])
+    assert out[lt] == lt
+    keep = np.array([i for i in range(18) if i != rt])
+    for t in range(50, 60):  # the right toe is hidden: its label is free
+        out = lab.step(t, t2[keep], walk[t][keep])
+    assert out[list(keep).index(lt)] == lt
+    assert lab.state.label_of[99] == lt
+
+
+@pytest.mark.skipif(not C3D.is_file(), reason=f"real data {C3D} not present")
+def test_real_walk_session_toes_labelled(tmp_path):
+    """Issue 5 regression: the simulated CMU 07_01 session (real detector, body occlusion)."""
+    from common.calibration import load_calibration
+    from common.markers import read_markers, to_marker_set
+    from common.sessions import SessionReader
+    from common.sim.session import simulate
+    from reconstruct_node.session_io import load_dots
+
+    simulate(f"c3d:{C3D}", tmp_path / "s", noise_px=0.1, seed=0, progress=False)
+    gt = tmp_path / "s" / "ground_truth"
+    cal = load_calibration(gt / "calibration.toml")
+    data = load_dots(SessionReader(tmp_path / "s"), cal)
+    cams = data["cameras"]
+    rec = reconstruct_frames(cams, data["frames_uv"])
+    truth = to_marker_set(read_markers(gt / "markers.c3d"), allow_missing=True)
+    T = rec.xyz_m.shape[0]
+    a = data["first_frame"] - truth.first_frame
+    xyz_t = np.full((T, 18, 3), np.nan)
+    lo, hi = max(a, 0), min(a + T, truth.n_frames)
+    xyz_t[lo - a:hi - a] = truth.xyz_m[lo:hi]
+    ev = evaluate(rec, xyz_t, [cal.camera(c.id) for c in cams], data["frames_uv"])
+    assert ev["ghosts"] == 0
+    assert ev["right_label_fraction"] >= 0.999
+    assert ev["reconstructed_fraction"] >= 0.99
+
+
 # -- pipeline ----------------------------------------------------------------
 def _run(xyz, cams, **kw):
     frames, _ = project_dots(cams, xyz, noise_px=0.1, seed=3, **kw)
