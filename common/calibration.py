@@ -6,7 +6,6 @@ Unknown keys outside ``[camera.quality]`` are errors naming the key.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import tomli_w
 
 from .camera import Camera
 from .errors import InputError
+from .tomlio import load_toml
 
 _CAMERA_KEYS = {"id", "width", "height", "fx", "fy", "cx", "cy", "dist", "rvec", "tvec", "quality"}
 _TOP_KEYS = {"units", "world", "camera"}
@@ -129,14 +129,7 @@ def calibration_from_dict(doc: dict, source: str = "calibration") -> Calibration
 
 def load_calibration(path: str | Path) -> Calibration:
     """Read a calibration TOML file; :class:`InputError` names the file and key at fault."""
-    path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"calibration file {path} does not exist") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid TOML: {e}") from None
-    return calibration_from_dict(doc, str(path))
+    return calibration_from_dict(load_toml(path, "calibration file"), str(path))
 
 
 def _clean(obj):

@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import dataclasses
 import re
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .errors import InputError
+from .tomlio import load_toml
 
 CAMERA_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 ENDPOINT_RE = re.compile(r"^(tcp://[^\s:]+:\d+|ipc://\S+|inproc://\S+)$")
@@ -257,11 +257,4 @@ def config_from_dict(doc: dict, source: str = "studio config") -> StudioConfig:
 
 def load_config(path: str | Path) -> StudioConfig:
     """Read and validate a studio TOML file."""
-    path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"studio config {path} does not exist") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid TOML: {e}") from None
-    return config_from_dict(doc, str(path))
+    return config_from_dict(load_toml(path, "studio config"), str(path))

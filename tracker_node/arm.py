@@ -25,7 +25,6 @@ Every quantity comes with its exact derivative with respect to θ.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -33,6 +32,7 @@ import numpy as np
 
 from common.camera import Camera
 from common.errors import InputError
+from common.tomlio import load_toml
 
 #: ARM.toml keys (SPEC §4), required then optional with their defaults.
 REQUIRED_KEYS = ("L_upper_m", "L_fore_m", "L_hand_m", "r_upper_top_m", "r_upper_bottom_m",
@@ -150,14 +150,7 @@ def arm_from_dict(doc: dict, source: str = "arm model") -> ArmModel:
 
 def load_arm(path) -> ArmModel:
     """Read an ARM.toml file (SPEC §4)."""
-    path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"arm model file {path} does not exist") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid TOML: {e}") from None
-    return arm_from_dict(doc, str(path))
+    return arm_from_dict(load_toml(path, "arm model file"), str(path))
 
 
 def save_arm(arm: ArmModel, path) -> None:
