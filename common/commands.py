@@ -199,19 +199,11 @@ class ReplayPublisher:
                  send_timeout_ms: int = 10000):
         import zmq
 
-        from .transport import context
+        from .transport import bound_socket
 
         self.endpoint = endpoint
-        self.sock = context().socket(zmq.XPUB)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.setsockopt(zmq.SNDHWM, hwm)
-        self.sock.setsockopt(zmq.XPUB_NODROP, 1)
-        self.sock.setsockopt(zmq.SNDTIMEO, send_timeout_ms)
-        try:
-            self.sock.bind(bind or endpoint)
-        except zmq.ZMQError as e:
-            self.sock.close(0)
-            raise OSError(f"cannot bind {bind or endpoint}: {e}") from None
+        self.sock = bound_socket(zmq.XPUB, endpoint, bind, SNDHWM=hwm, XPUB_NODROP=1,
+                                 SNDTIMEO=send_timeout_ms)
         self.sent = 0
         self.dropped = 0
         self.subscriptions = 0

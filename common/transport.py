@@ -45,7 +45,40 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-class Publisher:
+def bound_socket(kind: int, endpoint: str, bind: str | None = None, **options) -> zmq.Socket:
+    """A socket of ``kind`` (``zmq.PUB``, ``zmq.REP``, ...) with LINGER 0 and ``options``
+    (``zmq`` option names, e.g. ``SNDHWM=1000``), bound to ``bind`` or ``endpoint``.
+
+    Raises OSError naming the address when it cannot be bound (port in use).
+    """
+    sock = context().socket(kind)
+    sock.setsockopt(zmq.LINGER, 0)
+    for name, value in options.items():
+        sock.setsockopt(getattr(zmq, name), value)
+    try:
+        sock.bind(bind or endpoint)
+    except zmq.ZMQError as e:
+        sock.close(0)
+        raise OSError(f"cannot bind {bind or endpoint}: {e}") from None
+    return sock
+
+
+class _Closing:
+    """close() with LINGER 0 and use as a context manager, for the socket owners below."""
+
+    sock: zmq.Socket
+
+    def close(self) -> None:
+        self.sock.close(0)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class Publisher(_Closing):
     """A bound PUB socket.
 
     Parameters
@@ -58,14 +91,7 @@ class Publisher:
 
     def __init__(self, endpoint: str, bind: str | None = None, hwm: int = PUB_HWM):
         self.endpoint = endpoint
-        self.sock = context().socket(zmq.PUB)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.setsockopt(zmq.SNDHWM, hwm)
-        try:
-            self.sock.bind(bind or endpoint)
-        except zmq.ZMQError as e:
-            self.sock.close(0)
-            raise OSError(f"cannot bind {bind or endpoint}: {e}") from None
+        self.sock = bound_socket(zmq.PUB, endpoint, bind, SNDHWM=hwm)
         self.sent = 0
 
     def send(self, topic: str, payload: bytes) -> None:
@@ -76,17 +102,8 @@ class Publisher:
         except zmq.Again:
             pass
 
-    def close(self) -> None:
-        self.sock.close(0)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-class Subscriber:
+class Subscriber(_Closing):
     """A SUB socket connected to one or more publishers.
 
     Parameters
@@ -129,15 +146,6 @@ class Subscriber:
             return frames[0].decode(), frames[1]
         except UnicodeDecodeError:
             raise MessageError("type", "topic frame is not UTF-8") from None
-
-    def close(self) -> None:
-        self.sock.close(0)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 class Heartbeat:
@@ -260,17 +268,11 @@ def request(endpoint: str, msg: dict, timeout_ms: float = REQUEST_TIMEOUT_MS) ->
         sock.close(0)
 
 
-class Replier:
+class Replier(_Closing):
     """A bound REP socket answering msgpack maps; the node polls it in its loop."""
 
     def __init__(self, endpoint: str, bind: str | None = None):
-        self.sock = context().socket(zmq.REP)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        try:
-            self.sock.bind(bind or endpoint)
-        except zmq.ZMQError as e:
-            self.sock.close(0)
-            raise OSError(f"cannot bind {bind or endpoint}: {e}") from None
+        self.sock = bound_socket(zmq.REP, endpoint, bind)
 
     def serve_once(self, handler, timeout_ms: float = 0) -> bool:
         """Answer one pending request with ``handler(map) -> map``; False when none waited.
@@ -290,9 +292,6 @@ class Replier:
             reply = {"ok": False, "error": f"{type(e).__name__}: {e}"}
         self.sock.send(msgpack.packb(reply, use_bin_type=True, default=_np_default))
         return True
-
-    def close(self) -> None:
-        self.sock.close(0)
 
 
 def _np_default(o):
