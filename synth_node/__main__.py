@@ -114,8 +114,12 @@ def main(argv: list[str] | None = None) -> int:
             rep.serve_once(handler, timeout_ms=POLL_MS)
             hb.publish_if_due(pub)
     finally:
-        rep.close()
-        pub.close()
+        hb.state = "stopped"  # the last heartbeat says so, as every node's does
+        try:
+            pub.send(hb.topic, hb.payload())
+        finally:
+            rep.close()
+            pub.close()
     return 0
 
 
