@@ -42,6 +42,8 @@ CAMERA_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 FRAME_ENCODINGS = ("gray8", "bgr8", "ycrcb8", "jpeg")
 ARM_STATES = ("init", "tracking", "lost")
 UINT64_MAX = 2**64 - 1
+#: a larger forward seq jump is a restarted publisher, not loss (4.8 h at 60 Hz)
+MAX_SEQ_GAP = 1 << 20
 
 
 class MessageError(ValueError):
@@ -369,13 +371,15 @@ def check_topic(topic_str: str, msg: Mapping) -> None:
 class Counters:
     """Running counts of what a receiver accepted, rejected and lost.
 
-    ``lost`` counts gaps in ``seq`` per stream (src, kind).
+    ``lost`` counts gaps in ``seq`` per stream (src, kind); a jump larger than
+    :data:`MAX_SEQ_GAP` is a restarted stream (``restarts``), not loss.
     """
 
     def __init__(self) -> None:
         self.accepted = 0
         self.rejected = 0
         self.lost = 0
+        self.restarts = 0
         self.last_error: str = ""
         self._seq: dict[tuple[str, str], int] = {}
 
@@ -390,5 +394,8 @@ class Counters:
         last = self._seq.get(key)
         self._seq[key] = msg["seq"]
         gap = 0 if last is None or msg["seq"] <= last else msg["seq"] - last - 1
+        if gap > MAX_SEQ_GAP:  # not loss: a publisher that restarted its seq far ahead
+            self.restarts += 1
+            gap = 0
         self.lost += gap
         return gap

@@ -33,8 +33,6 @@ log = logging.getLogger(__name__)
 TOPIC_RE = re.compile(r"^([a-z_]+)/([A-Za-z0-9_-]{1,64})$")
 #: Most distinct streams one session may hold (a flood of invented topics is rejected).
 MAX_STREAMS = 256
-#: Larger seq jumps are a restarted stream, not loss (2**20 frames: 4.8 h at 60 Hz).
-MAX_GAP = 1 << 20
 #: Longest interval between two logged rejections.
 LOG_EVERY_S = 1.0
 
@@ -136,11 +134,10 @@ class Recorder:
             log.error("cannot write %s: %s", topic, e)
             return False
         self.streams.add(topic)
+        restarts = self.counters.restarts
         gap = self.counters.accept(msg)
-        if gap > MAX_GAP:  # not loss: a publisher that restarted its seq far ahead
-            log.warning("%s: seq jumped by %d; taken as a restarted stream", topic, gap)
-            self.counters.lost -= gap
-            gap = 0
+        if self.counters.restarts != restarts:
+            log.warning("%s: seq jumped to %d; taken as a restarted stream", topic, msg["seq"])
         self.hb.dropped += gap
         self.hb.item((t_recv_ns - msg["t_ns"]) * 1e-6)
         return True

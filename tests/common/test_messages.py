@@ -269,6 +269,13 @@ def test_counters_count_gaps_per_stream():
     assert (c.accepted, c.lost, c.rejected) == (6, 2, 1)
 
 
+def test_counters_take_a_huge_seq_jump_as_a_restart_not_loss():
+    c = M.Counters()
+    for seq in (0, 1, M.MAX_SEQ_GAP + 10, M.MAX_SEQ_GAP + 12):
+        c.accept(decode(encode("dots", "cap", seq, 0, **valid_fields("dots"))))
+    assert (c.lost, c.restarts) == (1, 1)
+
+
 def test_docs_list_every_kind_and_field():
     from pathlib import Path
 
