@@ -80,39 +80,66 @@ def undistort_rays_ref(cam, uv_px: np.ndarray, iterations: int = 5
 
 
 @njit(cache=True, error_model="numpy")
+def _solve_point_nb(P, xy, mask, n, o, A):
+    """One point's homogeneous solve with the world origin moved to ``o`` (3,); NaN if < 2 views."""
+    C = xy.shape[0]
+    A[:, :] = 0.0
+    used = 0
+    for c in range(C):
+        x, y = xy[c, n, 0], xy[c, n, 1]
+        if not mask[c, n] or not (np.isfinite(x) and np.isfinite(y)):
+            continue
+        used += 1
+        s1 = 0.0
+        s2 = 0.0
+        for j in range(4):
+            p0, p1, p2 = P[c, 0, j], P[c, 1, j], P[c, 2, j]
+            if j == 3:  # translated projection: last column + P[:, :3] @ o
+                for k in range(3):
+                    p0 += P[c, 0, k] * o[k]
+                    p1 += P[c, 1, k] * o[k]
+                    p2 += P[c, 2, k] * o[k]
+            a1 = x * p2 - p0
+            a2 = y * p2 - p1
+            A[2 * c, j] = a1
+            A[2 * c + 1, j] = a2
+            s1 += a1 * a1
+            s2 += a2 * a2
+        s1 = max(np.sqrt(s1), 1e-300)
+        s2 = max(np.sqrt(s2), 1e-300)
+        for j in range(4):
+            A[2 * c, j] /= s1
+            A[2 * c + 1, j] /= s2
+    res = np.full(3, np.nan)
+    if used < 2:
+        return res
+    _, _, vt = np.linalg.svd(A)
+    w = vt[3, 3]
+    for j in range(3):
+        res[j] = vt[3, j] / w + o[j]
+    return res
+
+
+@njit(cache=True, error_model="numpy")
 def triangulate_nview_nb(P, xy, mask):
-    """Kernel of eq. B.28: P (C, 3, 4), xy (C, N, 2), mask (C, N) bool -> (N, 3)."""
+    """Kernel of eq. B.28: P (C, 3, 4), xy (C, N, 2), mask (C, N) bool -> (N, 3).
+
+    Two solves per point, the second with the origin at the first estimate,
+    as :func:`reconstruct_node.triangulate.triangulate_nview` (origin independence).
+    """
     C, N = xy.shape[0], xy.shape[1]
     out = np.full((N, 3), np.nan)
     A = np.zeros((2 * C, 4))
+    zero = np.zeros(3)
     for n in range(N):
-        A[:, :] = 0.0
-        used = 0
-        for c in range(C):
-            x, y = xy[c, n, 0], xy[c, n, 1]
-            if not mask[c, n] or not (np.isfinite(x) and np.isfinite(y)):
-                continue
-            used += 1
-            s1 = 0.0
-            s2 = 0.0
-            for j in range(4):
-                a1 = x * P[c, 2, j] - P[c, 0, j]
-                a2 = y * P[c, 2, j] - P[c, 1, j]
-                A[2 * c, j] = a1
-                A[2 * c + 1, j] = a2
-                s1 += a1 * a1
-                s2 += a2 * a2
-            s1 = max(np.sqrt(s1), 1e-300)
-            s2 = max(np.sqrt(s2), 1e-300)
-            for j in range(4):
-                A[2 * c, j] /= s1
-                A[2 * c + 1, j] /= s2
-        if used < 2:
-            continue
-        _, _, vt = np.linalg.svd(A)
-        w = vt[3, 3]
+        X0 = _solve_point_nb(P, xy, mask, n, zero, A)
+        if not (np.isfinite(X0[0]) and np.isfinite(X0[1]) and np.isfinite(X0[2])):
+            if np.isnan(X0[0]):
+                continue  # fewer than two views
+            X0 = zero
+        X = _solve_point_nb(P, xy, mask, n, X0, A)
         for j in range(3):
-            out[n, j] = vt[3, j] / w
+            out[n, j] = X[j]
     return out
 
 

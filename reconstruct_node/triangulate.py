@@ -42,9 +42,24 @@ def triangulate_nview(P: np.ndarray, xy: np.ndarray, mask: np.ndarray | None = N
     if mask is not None:
         ok &= np.asarray(mask, bool)
     x = np.where(ok[..., None], xy, 0.0)
-    # rows (N, C, 2, 4)
-    r1 = x[:, :, 0, None] * P[:, None, 2, :] - P[:, None, 0, :]
-    r2 = x[:, :, 1, None] * P[:, None, 2, :] - P[:, None, 1, :]
+    X0 = _solve(np.broadcast_to(P[:, None], (C, N, 3, 4)), x, ok)
+    # The homogeneous solve depends on where the world origin is (row scaling
+    # weighs the 4th coordinate against the others).  Solving again with the
+    # origin moved to each point's first estimate (Hartley's conditioning)
+    # makes the result independent of the frame the cameras are given in.
+    X0 = np.where(np.isfinite(X0), X0, 0.0)
+    Pn = np.broadcast_to(P[:, None], (C, N, 3, 4)).copy()
+    Pn[..., 3] += np.einsum("cij,nj->cni", P[:, :, :3], X0)
+    out = _solve(Pn, x, ok) + X0
+    out[ok.sum(axis=0) < 2] = np.nan
+    return out
+
+
+def _solve(P: np.ndarray, x: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Least-squares homogeneous solve (N, 3) with per-observation P (C, N, 3, 4)."""
+    C, N = ok.shape
+    r1 = x[:, :, 0, None] * P[:, :, 2, :] - P[:, :, 0, :]
+    r2 = x[:, :, 1, None] * P[:, :, 2, :] - P[:, :, 1, :]
     A = np.stack([r1, r2], axis=2)  # (C, N, 2, 4)
     A = A / np.maximum(np.linalg.norm(A, axis=3, keepdims=True), 1e-300)
     A = np.where(ok[:, :, None, None], A, 0.0)
@@ -52,9 +67,7 @@ def triangulate_nview(P: np.ndarray, xy: np.ndarray, mask: np.ndarray | None = N
     _, _, vt = np.linalg.svd(A)
     X = vt[:, -1, :]
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = X[:, :3] / X[:, 3:4]
-    out[ok.sum(axis=0) < 2] = np.nan
-    return out
+        return X[:, :3] / X[:, 3:4]
 
 
 def triangulate_cameras(cameras, uv_px: np.ndarray, mask: np.ndarray | None = None

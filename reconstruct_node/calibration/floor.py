@@ -22,9 +22,9 @@ import numpy as np
 
 from common.camera import Camera, rotation_to_rvec
 from common.errors import InputError
+from reconstruct_node.triangulate import ray_residuals, triangulate_cameras
 
-from .wand import CalibrationError, _triangulate_centred, sampson_distance, skew
-from reconstruct_node.triangulate import ray_residuals
+from .wand import CalibrationError, sampson_distance, skew
 
 #: most a measured leg may differ from the one given
 MAX_LEG_ERROR = 0.05
@@ -253,7 +253,7 @@ def calibrate_floor(cameras: list[Camera], frames_uv: list[list[np.ndarray | Non
             f"fewer than two cameras saw exactly three dots in {MIN_FRAMES}+ frames ({seen}); "
             f"place the triangle where several cameras see all three bulbs, and nothing else lit")
     uv = match_dots(cameras, mean_uv)
-    P = _triangulate_centred(cameras, uv)
+    P = triangulate_cameras(cameras, uv)
     ray = ray_residuals(cameras, uv, P)
     up = np.mean([c.center_m for c in cameras], axis=0)
     R_f, o, order, fig, warnings = floor_frame(P, legs_m, up)

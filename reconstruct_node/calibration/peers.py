@@ -52,7 +52,7 @@ def thesis_alternation(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: f
     C, F = init.seen.shape
     uv = init.uv.reshape(C, F * 2, 2)
     for _ in range(iterations):
-        X = W._triangulate_centred(cams, uv)
+        X = W.triangulate_cameras(cams, uv)
         new = []
         for c, cam in enumerate(cams):
             ok = np.isfinite(uv[c]).all(1) & np.isfinite(X).all(1)

@@ -227,7 +227,7 @@ def _final_order(cams: list[Camera], uv: np.ndarray, seen: np.ndarray, f_px: flo
     multi = seen.sum(0) >= 3
     for _ in range(2):
         sub = np.where((seen & multi[None])[..., None, None], uv, np.nan)
-        X = _triangulate_centred(cams, sub.reshape(C, F * 2, 2)).reshape(F, 2, 3)
+        X = triangulate_cameras(cams, sub.reshape(C, F * 2, 2)).reshape(F, 2, 3)
         n = 0
         for c, cam in enumerate(cams):
             m = seen[c] & multi & np.isfinite(X).all(axis=(1, 2))
@@ -280,24 +280,6 @@ def _triangulate_frames(Rs, ts, xy, seen):
     return out
 
 
-def _triangulate_centred(cameras: list[Camera], uv_px: np.ndarray) -> np.ndarray:
-    """:func:`triangulate_cameras` in a frame centred on the points (N, 3), result in the cameras' frame.
-
-    The homogeneous (DLT) triangulation is not invariant to the choice of
-    world origin: with the origin at a camera centre (``camera:<id>``) the
-    rod-length std on the default rig grows from 0.59 to 0.73 mm.  Shifting
-    the origin to the points' centroid (Hartley's conditioning) makes the
-    figures independent of the frame the calibration is expressed in.
-    """
-    X = triangulate_cameras(cameras, uv_px)
-    ok = np.isfinite(X).all(1)
-    if not ok.any():
-        return X
-    o = np.median(X[ok], axis=0)
-    shifted = [c.with_extrinsics(c.rvec, c.tvec + c.R @ o) for c in cameras]
-    return triangulate_cameras(shifted, uv_px) + o
-
-
 def wand_figures(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float) -> dict:
     """The thesis's figures of a calibration on wand observations uv (C, F, 2, 2).
 
@@ -315,7 +297,7 @@ def wand_figures(cameras: list[Camera], uv_px: np.ndarray, rod_length_m: float) 
     C, F = uv_px.shape[:2]
     seen = np.isfinite(uv_px).all(axis=(2, 3))
     uv = np.where(seen[..., None, None], uv_px, np.nan)
-    X = _triangulate_centred(cameras, uv.reshape(C, F * 2, 2)).reshape(F, 2, 3)
+    X = triangulate_cameras(cameras, uv.reshape(C, F * 2, 2)).reshape(F, 2, 3)
     X[np.isfinite(X).all(-1).sum(-1) < 2] = np.nan  # both bulbs or neither
     rod = np.linalg.norm(X[:, 1] - X[:, 0], axis=1)
     ray = ray_residuals(cameras, uv.reshape(C, F * 2, 2), X.reshape(F * 2, 3)).reshape(C, F, 2)
