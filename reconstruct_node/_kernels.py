@@ -3,9 +3,10 @@
 * :func:`undistort_rays` — distorted pixels → undistorted normalized
   coordinates and world unit rays (reference: :func:`undistort_rays_ref`,
   i.e. ``Camera.undistort`` then ``[x, y, 1] @ R`` normalized).
-* :func:`triangulate_nview_nb` — thesis eq. B.28 (SVD of the stacked, row-
-  normalized ``x P3 - P1``, ``y P3 - P2`` rows), same contract as
-  :func:`reconstruct_node.triangulate.triangulate_nview` (the reference).
+* :func:`triangulate_nview_nb` — thesis eq. B.28 (null vector of the stacked, row-
+  normalized ``x P3 - P1``, ``y P3 - P2`` rows, as the smallest eigenvector of
+  their 4x4 normal matrix by Jacobi rotations), same contract as
+  :func:`reconstruct_node.triangulate.triangulate_nview` (the reference, SVD).
 * :func:`refine_nview_nb` — Gauss-Newton on the weighted reprojection error,
   same contract as :func:`reconstruct_node.triangulate.refine_nview`.
 
@@ -80,43 +81,101 @@ def undistort_rays_ref(cam, uv_px: np.ndarray, iterations: int = 5
 
 
 @njit(cache=True, error_model="numpy")
+def _null_vector_sym4(M, v):
+    """Unit eigenvector ``v`` (4,) of the smallest eigenvalue of the symmetric 4x4 ``M``.
+
+    Cyclic Jacobi rotations (``M`` is overwritten). For the normal matrix ``A^T A``
+    of eq. B.28 this is the right singular vector of A's smallest singular value,
+    without LAPACK's per-call overhead (an 8x4 ``np.linalg.svd`` costs ~13 us here,
+    this ~1 us).
+    """
+    V = np.eye(4)
+    for _ in range(30):
+        off = 0.0
+        for p in range(3):
+            for q in range(p + 1, 4):
+                off += M[p, q] * M[p, q]
+        diag = 0.0
+        for p in range(4):
+            diag += M[p, p] * M[p, p]
+        if off <= 1e-36 * diag:
+            break
+        for p in range(3):
+            for q in range(p + 1, 4):
+                apq = M[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (M[q, q] - M[p, p]) / (2.0 * apq)
+                if theta >= 0:
+                    t = 1.0 / (theta + np.sqrt(1.0 + theta * theta))
+                else:
+                    t = -1.0 / (-theta + np.sqrt(1.0 + theta * theta))
+                c = 1.0 / np.sqrt(1.0 + t * t)
+                s = t * c
+                for k in range(4):  # M <- M J (columns p, q)
+                    mkp, mkq = M[k, p], M[k, q]
+                    M[k, p] = c * mkp - s * mkq
+                    M[k, q] = s * mkp + c * mkq
+                for k in range(4):  # M <- J^T M (rows p, q)
+                    mpk, mqk = M[p, k], M[q, k]
+                    M[p, k] = c * mpk - s * mqk
+                    M[q, k] = s * mpk + c * mqk
+                for k in range(4):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p] = c * vkp - s * vkq
+                    V[k, q] = s * vkp + c * vkq
+    j = 0
+    for p in range(1, 4):
+        if M[p, p] < M[j, j]:
+            j = p
+    for k in range(4):
+        v[k] = V[k, j]
+
+
+@njit(cache=True, error_model="numpy")
 def _solve_point_nb(P, xy, mask, n, o, A):
-    """One point's homogeneous solve with the world origin moved to ``o`` (3,); NaN if < 2 views."""
+    """One point's homogeneous solve with the world origin moved to ``o`` (3,); NaN if < 2 views.
+
+    ``A`` is a (4, 4) work array: the normal matrix of the stacked, row-normalized
+    ``x P3 - P1``, ``y P3 - P2`` rows (eq. B.28), whose smallest eigenvector is
+    the SVD's null vector of the rows.
+    """
     C = xy.shape[0]
     A[:, :] = 0.0
+    row = np.empty(4)
     used = 0
     for c in range(C):
         x, y = xy[c, n, 0], xy[c, n, 1]
         if not mask[c, n] or not (np.isfinite(x) and np.isfinite(y)):
             continue
         used += 1
-        s1 = 0.0
-        s2 = 0.0
-        for j in range(4):
-            p0, p1, p2 = P[c, 0, j], P[c, 1, j], P[c, 2, j]
-            if j == 3:  # translated projection: last column + P[:, :3] @ o
-                for k in range(3):
-                    p0 += P[c, 0, k] * o[k]
-                    p1 += P[c, 1, k] * o[k]
-                    p2 += P[c, 2, k] * o[k]
-            a1 = x * p2 - p0
-            a2 = y * p2 - p1
-            A[2 * c, j] = a1
-            A[2 * c + 1, j] = a2
-            s1 += a1 * a1
-            s2 += a2 * a2
-        s1 = max(np.sqrt(s1), 1e-300)
-        s2 = max(np.sqrt(s2), 1e-300)
-        for j in range(4):
-            A[2 * c, j] /= s1
-            A[2 * c + 1, j] /= s2
+        for r_ in range(2):
+            s = 0.0
+            for j in range(4):
+                p0, p1, p2 = P[c, 0, j], P[c, 1, j], P[c, 2, j]
+                if j == 3:  # translated projection: last column + P[:, :3] @ o
+                    for k in range(3):
+                        p0 += P[c, 0, k] * o[k]
+                        p1 += P[c, 1, k] * o[k]
+                        p2 += P[c, 2, k] * o[k]
+                a = x * p2 - p0 if r_ == 0 else y * p2 - p1
+                row[j] = a
+                s += a * a
+            s = max(s, 1e-300)
+            for i in range(4):
+                for j in range(i, 4):
+                    A[i, j] += row[i] * row[j] / s
     res = np.full(3, np.nan)
     if used < 2:
         return res
-    _, _, vt = np.linalg.svd(A)
-    w = vt[3, 3]
+    for i in range(4):
+        for j in range(i):
+            A[i, j] = A[j, i]
+    v = np.empty(4)
+    _null_vector_sym4(A, v)
+    w = v[3]
     for j in range(3):
-        res[j] = vt[3, j] / w + o[j]
+        res[j] = v[j] / w + o[j]
     return res
 
 
@@ -129,7 +188,7 @@ def triangulate_nview_nb(P, xy, mask):
     """
     C, N = xy.shape[0], xy.shape[1]
     out = np.full((N, 3), np.nan)
-    A = np.zeros((2 * C, 4))
+    A = np.zeros((4, 4))
     zero = np.zeros(3)
     for n in range(N):
         X0 = _solve_point_nb(P, xy, mask, n, zero, A)
@@ -188,11 +247,24 @@ def refine_nview_nb(P, xy, xyz0, mask, w2, iterations):
                 break
             for i in range(3):
                 H[i, i] += 1e-12 * tr
-            dx = np.linalg.solve(H, g)
-            x0 -= dx[0]
-            x1 -= dx[1]
-            x2 -= dx[2]
-            if max(abs(dx[0]), abs(dx[1]), abs(dx[2])) < 1e-9:
+            # 3x3 solve by the adjugate (np.linalg.solve's LAPACK call costs more than this)
+            a, b, c_, d, e, f = H[0, 0], H[0, 1], H[0, 2], H[1, 1], H[1, 2], H[2, 2]
+            i00 = d * f - e * e
+            i01 = c_ * e - b * f
+            i02 = b * e - c_ * d
+            det = a * i00 + b * i01 + c_ * i02
+            if not (det != 0.0 and np.isfinite(det)):
+                break
+            i11 = a * f - c_ * c_
+            i12 = b * c_ - a * e
+            i22 = a * d - b * b
+            dx0 = (i00 * g[0] + i01 * g[1] + i02 * g[2]) / det
+            dx1 = (i01 * g[0] + i11 * g[1] + i12 * g[2]) / det
+            dx2 = (i02 * g[0] + i12 * g[1] + i22 * g[2]) / det
+            x0 -= dx0
+            x1 -= dx1
+            x2 -= dx2
+            if max(abs(dx0), abs(dx1), abs(dx2)) < 1e-9:
                 break
         X[n, 0] = x0
         X[n, 1] = x1
