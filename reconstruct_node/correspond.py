@@ -781,14 +781,19 @@ class Grouper:
                     found.append((float(dm[m]), tr))
         if not found:
             return False
-        uses: dict[int, int] = {}
+        # a dot is ambiguous when its loose triples pair it with two different dots of one
+        # camera; one marker seen by four cameras gives four consistent triples, not ambiguity
+        partners: dict[int, dict[int, set]] = {}
         for tri in loose:
             for s in tri:
-                uses[s] = uses.get(s, 0) + 1
+                for o in tri:
+                    if o != s:
+                        partners.setdefault(s, {}).setdefault(where[o][0], set()).add(o)
+        ambiguous = {s for s, by in partners.items() if any(len(v) > 1 for v in by.values())}
         linked = False
         taken: set = set()
         for dm, tri in sorted(found):
-            if any(uses[s] > 1 or s in taken for s in tri):
+            if any(s in ambiguous or s in taken for s in tri):
                 continue
             # a fourth camera's lone dot on the same point joins later through the attach step
             tid = self.thread_of[tri[0]]
