@@ -14,6 +14,7 @@ calibration``.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import sys
 import time
@@ -28,7 +29,7 @@ POLL_MS = 2
 class ReconstructNode:
     """Everything the node does, without sockets: feed payloads, get payloads back."""
 
-    def __init__(self, cfg, calibration, src: str = "reconstruct"):
+    def __init__(self, cfg, calibration, src: str = "reconstruct", async_init: bool = False):
         import numpy as np
 
         from .correspond import MatchRules
@@ -57,7 +58,8 @@ class ReconstructNode:
                                   sec.wait_ms, sec.tolerance_ms)
         self.rec = LiveReconstructor(cams, SegmentRules.from_config(sec),
                                      MatchRules.from_config(sec), start_pose=sec.start_pose,
-                                     interpolate=sec.interpolate == "on")
+                                     interpolate=sec.interpolate == "on",
+                                     async_init=async_init)
         self.interpolate = sec.interpolate
         self.seq = 0
         self.rejected = 0
@@ -66,6 +68,9 @@ class ReconstructNode:
         self.lost = 0
         self.skipped = 0  # stale frames drained when behind (counted in dropped)
         self.max_backlog = max(1, int(getattr(sec, "max_backlog", 4)))
+
+    def close(self) -> None:
+        self.rec.close()
 
     def feed(self, topic: str, payload: bytes, now_ns: int) -> None:
         """One received message; raises MessageError for an invalid one."""
@@ -137,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
                              "[reconstruct] calibration)")
         if not Path(cal_path).is_absolute() and not Path(cal_path).exists():
             cal_path = str(Path(args.config).parent / cal_path)
-        node = ReconstructNode(cfg, load_calibration(cal_path))
+        # the initial-labelling search (tens of ms) runs in a worker process: never on a frame
+        node = ReconstructNode(cfg, load_calibration(cal_path), async_init=True)
     except InputError as e:
         print(f"reconstruct-node: error: {e}", file=sys.stderr)
         return 2
@@ -151,6 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     log.info("subscribed to %d cameras, publishing markers/%s on %s", len(node.asm.cam_ids),
              node.studio, args.publish or sec.publish)
     t_end = time.monotonic() + args.max_seconds if args.max_seconds > 0 else None
+    # everything allocated so far (modules, numba, calibration) is permanent: no collection
+    # pass ever scans it again, so the per-frame collections stay short
+    gc.collect()
+    gc.freeze()
     try:
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
             try:
@@ -188,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             pub.send(hb.topic, hb.payload())
         finally:
+            node.close()
             sub.close()
             pub.close()
     return 0

@@ -16,6 +16,7 @@ at the first frame where all 18 markers are reconstructed) and returns the
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
@@ -127,13 +128,35 @@ class LiveFrame:
     n_cameras: int
 
 
+def _anatomy_job(xyz: np.ndarray, start_pose: str) -> tuple[np.ndarray, float]:
+    """The initial-labelling search (:func:`~reconstruct_node.label.anatomy_labels`), in a worker."""
+    from .label import anatomy_labels
+
+    return anatomy_labels(xyz, start_pose)
+
+
+def _worker_init() -> None:
+    try:
+        os.nice(10)  # the worker must not take the CPU from the frame loop
+    except OSError:
+        pass
+
+
 class LiveReconstructor:
-    """Incremental reconstruction and labelling, one studio frame at a time."""
+    """Incremental reconstruction and labelling, one studio frame at a time.
+
+    ``async_init``: the initial (anatomical) labelling search, tens of ms, runs in a
+    worker process instead of on the frame that qualifies for it: the frame is
+    published unlabelled at once and the labels found for its threads are applied
+    when the worker answers (a few frames later; threads merged meanwhile are
+    followed).  Off (the default: tests, offline-like use) the search runs inline
+    through :meth:`Labeller.step` as before.  The labelling logic is the same.
+    """
 
     def __init__(self, cameras, seg_rules: SegmentRules | None = None,
                  match_rules: MatchRules | None = None, label_rules: LabelRules | None = None,
                  start_pose: str = "auto", interpolate: bool = False,
-                 keep_frames: int = 600):
+                 keep_frames: int = 600, async_init: bool = False):
         self.cameras = list(cameras)
         self.ids = [c.id for c in self.cameras]
         self._sid = [0]
@@ -144,7 +167,68 @@ class LiveReconstructor:
         self.interpolate = interpolate
         self.keep_frames = keep_frames
         self.t = -1
-        self._alias: dict[int, int] = {}
+        self.start_pose = start_pose
+        self._pool = None
+        self._job = None  # (frame, tids, future) of the running initial-labelling search
+        self._merged_since: dict[int, int] = {}  # gone -> keep, while a job runs
+        self._last_submit: int | None = None
+        if async_init:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"),
+                                             initializer=_worker_init)
+            # start the worker and import its modules now (start-up), not on the first
+            # qualifying frame
+            self._pool.submit(_anatomy_job, np.zeros((len(MARKERS), 3)),
+                              start_pose).result(timeout=300)
+
+    def close(self) -> None:
+        """Stop the initial-labelling worker (async_init)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    def _async_label(self, t: int, tids: np.ndarray, xyz: np.ndarray,
+                     merged: list) -> np.ndarray:
+        """Labels of frame t before the initial labelling exists (async_init)."""
+        st = self.labeller.state
+        rules = self.labeller.rules
+        for keep, gone in merged:
+            self._merged_since[gone] = keep
+        if self._job is not None and self._job[2].done():
+            t0, tids0, fut = self._job
+            self._job = None
+            try:
+                lab0, cost = fut.result()
+            except Exception as e:  # a failed search is a failed attempt, never fatal
+                lab0, cost = None, float("inf")
+                st.events.append({"frame": int(t0), "event": "initial_failed",
+                                  "error": str(e)[:200]})
+            if lab0 is not None and cost < rules.init_max_cost:
+                alive = self.grouper.members
+                for p in np.flatnonzero(lab0 >= 0):
+                    u = int(tids0[p])
+                    while u in self._merged_since:
+                        u = self._merged_since[u]
+                    if u in alive:
+                        st.label_of[u] = int(lab0[p])
+                st.initialized = True
+                st.events.append({"frame": int(t0), "event": "initial", "cost": float(cost),
+                                  "applied_frame": int(t)})
+            self._merged_since.clear()
+        if st.initialized:
+            return self.labeller.step(t, tids, xyz)
+        P = len(tids)
+        due = self._last_submit is None or t - self._last_submit >= rules.init_every \
+            or t < self._last_submit
+        if self._job is None and due and len(MARKERS) <= P <= len(MARKERS) + 2:
+            self._last_submit = t
+            self._merged_since.clear()
+            self._job = (t, np.array(tids, copy=True),
+                         self._pool.submit(_anatomy_job, np.array(xyz, copy=True),
+                                           self.start_pose))
+        return np.full(P, -1)
 
     def step(self, frame: int, uv_by_cam: dict, dt_frames=None, t_ns: int = 0) -> LiveFrame:
         """Reconstruct one studio frame.
@@ -182,7 +266,10 @@ class LiveReconstructor:
                 st.label_of[keep] = st.label_of.pop(gone)
             else:
                 st.label_of.pop(gone, None)
-        lab = self.labeller.step(t, fr.tids, fr.xyz_m)
+        if self._pool is not None and not st.initialized:
+            lab = self._async_label(t, fr.tids, fr.xyz_m, fr.merged)
+        else:
+            lab = self.labeller.step(t, fr.tids, fr.xyz_m)
         M = len(MARKERS)
         xyz = np.full((M, 3), np.nan)
         res = np.full(M, np.nan)

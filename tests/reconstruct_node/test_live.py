@@ -116,6 +116,42 @@ def test_node_step_reconstructs_and_labels():
     assert node.lost == 0
 
 
+def test_async_initial_labelling_matches_inline():
+    """The anatomical search in a worker process labels the same threads, a few frames later,
+    and never on the critical path (the frame that qualifies is published unlabelled)."""
+    from reconstruct_node.live import LiveReconstructor
+
+    cams = _rig(4)
+    xyz = _walk(2.0)
+    frames, _ = project_dots(cams, xyz, noise_px=0.1, seed=2)
+    inline = LiveReconstructor(cams)
+    worker = LiveReconstructor(cams, async_init=True)
+    try:
+        t_end = time.monotonic() + 120
+        first = None
+        for k, fr in enumerate(frames):
+            uv = {c.id: fr[i] for i, c in enumerate(cams)}
+            a = inline.step(k, uv)
+            if worker._job is not None:  # deterministic test: wait for the worker's answer
+                while not worker._job[2].done() and time.monotonic() < t_end:
+                    time.sleep(0.01)
+            b = worker.step(k, uv)
+            if first is None and np.isfinite(b.xyz_m[:, 0]).any():
+                first = k
+            if first is not None and k > first:
+                # same threads, same labels once both are labelled
+                ok = np.isfinite(a.xyz_m[:, 0]) & np.isfinite(b.xyz_m[:, 0])
+                np.testing.assert_allclose(a.xyz_m[ok], b.xyz_m[ok], atol=1e-9)
+        ev_i = [e for e in inline.labeller.state.events if e["event"] == "initial"]
+        ev_w = [e for e in worker.labeller.state.events if e["event"] == "initial"]
+        assert ev_i and ev_w and ev_w[0]["frame"] == ev_i[0]["frame"]
+        assert ev_w[0]["applied_frame"] == ev_w[0]["frame"] + 1  # the next frame
+        assert first == ev_w[0]["applied_frame"]
+        assert worker.labeller.state.label_of == inline.labeller.state.label_of
+    finally:
+        worker.close()
+
+
 def test_node_rejects_uncalibrated_studio():
     from common.errors import InputError
 
