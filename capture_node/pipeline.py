@@ -11,10 +11,11 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
+import msgpack
 import numpy as np
 
 from common.errors import InputError
-from common.messages import encode, topic
+from common.messages import SCHEMA_VERSION, encode, topic
 
 from .detect import Detector
 from .sources import Frame
@@ -23,6 +24,8 @@ log = logging.getLogger(__name__)
 
 FRAME_MODES = ("off", "gray8", "ycrcb8", "jpeg")
 JPEG_QUALITY = 90
+_U8, _U16 = np.dtype(np.uint8), np.dtype(np.uint16)
+_F4 = np.dtype("<f4")
 
 
 @dataclass
@@ -60,6 +63,9 @@ class CaptureState:
     last_error: str = ""
     dots_topic: str = field(init=False)
     frame_topic: str = field(init=False)
+    _dots_msg: dict = field(init=False, repr=False, compare=False)
+    _shape: tuple = field(init=False, repr=False)
+    _packer: msgpack.Packer = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.frames not in FRAME_MODES:
@@ -68,6 +74,15 @@ class CaptureState:
             raise InputError("frame_decimate must be >= 1")
         self.dots_topic = topic("dots", self.cam)
         self.frame_topic = topic("frame", self.cam)
+        self._shape = (self.height, self.width)
+        # the dots message as common.messages.build makes it (same keys, same order), its
+        # per-frame values filled in by encode_dots: one msgpack call per frame
+        self._dots_msg = {"v": SCHEMA_VERSION, "kind": "dots", "src": self.src, "seq": 0,
+                          "t_ns": 0, "cam": self.cam, "frame": 0, "width": int(self.width),
+                          "height": int(self.height),
+                          "dots": {"dtype": _F4.str, "shape": [0, 3], "data": b""},
+                          "dropped": 0, "trigger": -1}
+        self._packer = msgpack.Packer(use_bin_type=True)
 
 
 def make_state(cam: str, width: int, height: int, *, threshold=None, estimator="gauss",
@@ -83,6 +98,10 @@ def make_state(cam: str, width: int, height: int, *, threshold=None, estimator="
 
 
 def _check_image(state: CaptureState, img) -> str | None:
+    """None for a frame the detector takes, else what is wrong with it."""
+    if type(img) is np.ndarray and img.shape == state._shape and (
+            img.dtype is _U8 or img.dtype is _U16):
+        return None  # the common case, without the slower comparisons below
     if not isinstance(img, np.ndarray) or img.ndim != 2:
         return f"frame is not a grayscale (H, W) image (shape {getattr(img, 'shape', None)})"
     if img.dtype not in (np.uint8, np.uint16):
@@ -91,6 +110,24 @@ def _check_image(state: CaptureState, img) -> str | None:
         return (f"frame is {img.shape[1]}x{img.shape[0]}, configured "
                 f"{state.width}x{state.height}")
     return None
+
+
+def encode_dots(state: CaptureState, frame: Frame, dots: np.ndarray) -> bytes:
+    """The ``dots/<cam>`` payload of a frame: the bytes ``common.messages.encode("dots", ...)``
+    gives for the same fields, from the state's pre-built map (no per-frame schema walk)."""
+    d = np.ascontiguousarray(dots, dtype=_F4)
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise ValueError(f"detector returned dots of shape {d.shape}, expected (N, 3)")
+    m = state._dots_msg
+    m["seq"] = int(state.seq)
+    m["t_ns"] = int(frame.t_ns)
+    m["frame"] = int(frame.index)
+    arr = m["dots"]
+    arr["shape"][0] = int(d.shape[0])
+    arr["data"] = d.tobytes()
+    m["dropped"] = int(state.pending_dropped)
+    m["trigger"] = int(state.trigger)
+    return state._packer.pack(m)
 
 
 def encode_frame(state: CaptureState, frame: Frame) -> bytes:
@@ -154,10 +191,7 @@ def step(state: CaptureState, frame: Frame, triggered: bool = False):
     state.blobs_rejected_total += det.last_rejected
     state.n_frames += 1
     state.n_dots += len(dots)
-    msgs = [(state.dots_topic,
-             encode("dots", state.src, state.seq, int(frame.t_ns), check=False, cam=state.cam,
-                    frame=int(frame.index), width=state.width, height=state.height, dots=dots,
-                    dropped=state.pending_dropped, trigger=state.trigger))]
+    msgs = [(state.dots_topic, encode_dots(state, frame, dots))]
     state.seq += 1
     state.pending_dropped = 0
     if state.frames != "off" and frame.index % state.frame_decimate == 0:

@@ -49,6 +49,35 @@ def test_step_one_message_per_frame_and_counters():
     assert m["seq"] == 2 and m["dropped"] == 0 and m["trigger"] == 3
 
 
+def test_step_payload_is_the_schema_encoding_byte_for_byte():
+    """The pre-built dots map gives exactly what common.messages.encode (validated) gives."""
+    from common.messages import encode
+
+    rng = np.random.default_rng(5)
+    st = make_state("c1", 160, 120, threshold=20.0, background=8.0, src="capture-c1")
+    frames = [_frame(rng, 0)[0], Frame(7, 123_456_789_012, np.zeros((120, 160), np.uint8), 2),
+              _frame(rng, 9, n=3)[0], Frame(10, 5, np.zeros((120, 160), np.uint16), 0)]
+    for k, f in enumerate(frames):
+        seq, dropped = st.seq, st.pending_dropped + f.dropped
+        st, msgs = step(st, f, triggered=(k == 2))
+        dots = decode(msgs[0][1], "dots")["dots"]
+        want = encode("dots", "capture-c1", seq, f.t_ns, cam="c1", frame=f.index, width=160,
+                      height=120, dots=dots, dropped=dropped, trigger=st.trigger)
+        assert msgs[0][1] == want, k
+    assert st.trigger == 9 and decode(msgs[0][1], "dots")["dots"].shape == (0, 3)
+
+
+def test_step_rejects_non_native_or_odd_frames():
+    st = make_state("c1", 16, 8, threshold=20.0, background=8.0)
+    bad = [np.zeros((8, 16), ">u2"), np.zeros((8, 16), np.float32), np.zeros((16, 8), np.uint8),
+           np.zeros((8, 16, 1), np.uint8), [[0] * 16] * 8]
+    for k, img in enumerate(bad):
+        st, msgs = step(st, Frame(k, k, img, 0))
+        assert msgs == [] and st.bad_frames == k + 1, k
+    st, msgs = step(st, Frame(9, 9, np.zeros((8, 16), np.uint8), 0))
+    assert decode(msgs[0][1], "dots")["dropped"] == len(bad)
+
+
 def test_step_caps_thousands_of_dots():
     rng = np.random.default_rng(1)
     st = make_state("c1", 320, 240, threshold=1.0, background=20.0, max_dots=64)
