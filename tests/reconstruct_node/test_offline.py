@@ -245,6 +245,46 @@ def test_starting_mid_walk_is_labelled():
     assert ev["labelled_of_seen2"] >= 0.95
 
 
+def _grouper_frame(cams, grouper, trackers, t, pts):
+    from reconstruct_node.offline import rays_of
+
+    sids, xys, ds = [], [], []
+    for c, cam in enumerate(cams):
+        uv = cam.project(pts)
+        s = trackers[c].step(uv)
+        xy, d = rays_of(cam, uv)
+        grouper.table.add(t, c, s, xy, d)
+        sids.append(s)
+        xys.append(xy)
+        ds.append(d)
+    return grouper.step(t, sids, xys, ds)
+
+
+def test_lone_dots_of_four_cameras_form_a_point_in_one_frame():
+    """A fast marker whose segments are new in all four cameras (a toe at toe-off, CMU 07_01).
+
+    Its four rays give four consistent triples; that is not an ambiguity (it was: every dot
+    was in more than one triple, so none was linked and the marker-frame was lost).
+    """
+    cams = ring_rig(4)
+    g = Grouper(cams)
+    ids = [0]
+    trackers = [SegmentTracker(SegmentRules(), ids) for _ in cams]
+    fr = _grouper_frame(cams, g, trackers, 0, np.array([[0.1, 0.2, 1.0]]))
+    assert len(fr.tids) == 1
+    assert bin(int(fr.support[0])).count("1") >= 3
+    assert np.linalg.norm(fr.xyz_m[0] - [0.1, 0.2, 1.0]) < 1e-6
+    # two markers whose dots pair up two ways in one camera stay ambiguous only where they are
+    g = Grouper(cams)
+    ids = [0]
+    trackers = [SegmentTracker(SegmentRules(), ids) for _ in cams]
+    fr = _grouper_frame(cams, g, trackers, 0, np.array([[0.1, 0.2, 1.0], [-0.4, 0.1, 0.5]]))
+    assert len(fr.tids) == 2
+    d = np.linalg.norm(fr.xyz_m[:, None] - np.array([[0.1, 0.2, 1.0], [-0.4, 0.1, 0.5]])[None],
+                       axis=2)
+    assert (d.min(axis=1) < 1e-6).all()
+
+
 def test_grouper_rejects_camera_without_extrinsics():
     cam = Camera("x", 640, 480, 600, 600, 320, 240)
     with pytest.raises(ValueError, match="intrinsics only"):
