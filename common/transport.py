@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 PUB_HWM = 1000
 SUB_HWM = 10000
 HEARTBEAT_INTERVAL_S = 1.0
+#: payloads at least this large are sent zero-copy
+ZERO_COPY_BYTES = 65536
 REQUEST_TIMEOUT_MS = 2000
 
 
@@ -95,9 +97,14 @@ class Publisher(_Closing):
         self.sent = 0
 
     def send(self, topic: str, payload: bytes) -> None:
-        """Send one message; never blocks (drops at the high-water mark)."""
+        """Send one message; never blocks (drops at the high-water mark).
+
+        Small payloads are copied (cheaper than zero-copy below ~64 kB, pyzmq's advice); large
+        ones (frames) are sent without a copy.
+        """
         try:
-            self.sock.send_multipart([topic.encode(), payload], flags=zmq.NOBLOCK, copy=False)
+            self.sock.send_multipart([topic.encode(), payload], flags=zmq.NOBLOCK,
+                                     copy=len(payload) < ZERO_COPY_BYTES)
             self.sent += 1
         except zmq.Again:
             pass
@@ -214,6 +221,10 @@ class Heartbeat:
             msg = msgpack.packb(m, use_bin_type=True)
         self._seq += 1
         return msg
+
+    def is_due(self, now: float | None = None) -> bool:
+        """True when :meth:`due` would return a payload (cheap: nothing is built)."""
+        return (time.monotonic() if now is None else now) >= self._next
 
     def due(self, now: float | None = None) -> bytes | None:
         now = time.monotonic() if now is None else now

@@ -398,3 +398,14 @@ def test_v4l2_device_sets_properties_and_converts_timestamps(monkeypatch, tmp_pa
 
     with pytest.raises(InputError, match="pixel_format"):
         V4L2Device(str(dev_path), 320, 240, 120.0, "RGB3")
+
+
+def test_heartbeat_is_due_agrees_with_due():
+    """The node builds its status extras only when is_due() says the 1 Hz status is due."""
+    from common.transport import Heartbeat
+
+    hb = Heartbeat("capture-c1", "capture", interval_s=1.0)
+    t = time.monotonic() + 10.0
+    assert hb.is_due(t) and hb.due(t) is not None
+    assert not hb.is_due(t + 0.5) and hb.due(t + 0.5) is None
+    assert hb.is_due(t + 1.0) and hb.due(t + 1.0) is not None
