@@ -115,8 +115,14 @@ class Reconstruction:
 
 def group_frames(cameras, frames_uv, seg_rules: SegmentRules | None = None,
                  match_rules: MatchRules | None = None, dt_frames=None,
-                 progress: bool = False) -> tuple[list[FrameResult], dict, dict]:
-    """Passes 1 and 2: segments and 3-D points of every frame (unlabelled)."""
+                 progress: bool = False, extras: list | None = None
+                 ) -> tuple[list[FrameResult], dict, dict]:
+    """Passes 1 and 2: segments and 3-D points of every frame (unlabelled).
+
+    ``extras``, when a list, receives per frame ``(xy, dirs, used)``: the
+    normalized coordinates and rays of every dot per camera (at studio time)
+    and whether the dot went into one of the frame's points.
+    """
     C = len(cameras)
     T = len(frames_uv)
     for t, fr in enumerate(frames_uv):
@@ -147,7 +153,14 @@ def group_frames(cameras, frames_uv, seg_rules: SegmentRules | None = None,
         sids_t, xy_t, d_t = per_frame[t]
         if dt_frames is not None:
             xy_t, d_t = shift_to_studio_time(table, sids_t, xy_t, d_t, cameras, dt_frames, t)
-        results.append(grouper.step(t, sids_t, xy_t, d_t))
+        fr = grouper.step(t, sids_t, xy_t, d_t)
+        results.append(fr)
+        if extras is not None:
+            # which dots went into this frame's points (a segment whose thread is a point)
+            pts = set(fr.tids.tolist())
+            used = [np.array([grouper.thread_of.get(s_, -1) in pts for s_ in sids_t[c].tolist()],
+                             bool) for c in range(C)]
+            extras.append((xy_t, d_t, used))
         if progress and (t % 500 == 0 or t == T - 1):
             print(f"reconstruct: frame {t + 1}/{T}", file=sys.stderr, flush=True)
     t_grp = time.perf_counter()
@@ -156,10 +169,146 @@ def group_frames(cameras, frames_uv, seg_rules: SegmentRules | None = None,
     return results, timing, counters
 
 
+@dataclass(frozen=True)
+class FillRules:
+    """Thresholds of the offline gap filling (:func:`fill_gaps`; metres, frames)."""
+
+    predict_m: float = 0.02  # a dot's ray within this of the predicted position is a candidate
+    attach_m: float = 0.0035  # every ray of the filled point passes within this of it
+    max_gap: int = 6  # labelled frames used for the prediction are at most this far away
+    context: int = 3  # labelled frames used on each side
+    extrapolate: int = 2  # frames beyond one side's last labelled frame (no other side)
+    iterations: int = 4  # sweeps (a gap fills from its ends inwards)
+
+    def __post_init__(self) -> None:
+        for k in ("predict_m", "attach_m"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"{k} must be positive, got {getattr(self, k)}")
+
+
+def predict_track(x: np.ndarray, t: int, rules: FillRules) -> np.ndarray | None:
+    """Position (3,) of a marker at frame t from its labelled frames nearby, or None.
+
+    ``x`` (T, 3) is the marker's trajectory (NaN where missing).  With
+    labelled frames on both sides (each within ``max_gap``), a polynomial
+    (quadratic when there are three or more samples) through up to
+    ``context`` frames per side is evaluated at t; with one side only, the
+    last ``context`` frames are extrapolated by at most ``extrapolate`` frames.
+    """
+    T = len(x)
+    ok = np.isfinite(x[:, 0])
+    before = [u for u in range(t - 1, max(t - 1 - rules.max_gap, -1), -1) if ok[u]]
+    after = [u for u in range(t + 1, min(t + 1 + rules.max_gap, T)) if ok[u]]
+    before, after = before[:rules.context], after[:rules.context]
+    if before and after:
+        u = np.array(before + after)
+    elif before and t - before[0] <= rules.extrapolate and len(before) >= 2:
+        u = np.array(before)
+    elif after and after[0] - t <= rules.extrapolate and len(after) >= 2:
+        u = np.array(after)
+    else:
+        return None
+    deg = min(2, len(u) - 1)
+    coef = np.polyfit(u - t, x[u], deg)  # (deg + 1, 3), evaluated at 0
+    return coef[-1]
+
+
+def fill_gaps(cameras, xyz_m: np.ndarray, residual_m: np.ndarray, support: np.ndarray,
+              unlabeled: list, extras: list, rules: FillRules | None = None,
+              refine: bool = True) -> int:
+    """Fill labelled markers' missing frames from dots no point used (offline, in place).
+
+    A marker missing at frame t whose position can be predicted from its own
+    labelled frames around t (:func:`predict_track`, looking both ways) is
+    triangulated from the free dots whose rays pass within ``predict_m`` of
+    the prediction — one per camera, the only dot of that camera within
+    twice that distance, at least two cameras — when every ray passes within
+    ``attach_m`` of the point, the point lies within ``predict_m`` of the
+    prediction and no other point of the frame is within ``2 * predict_m``.
+    With three or more rays the worst one may be left out once.  This
+    recovers the frames the conservative 2-D and overlap rules hold back:
+    a fast toe whose segments last one or two frames, the frames before two
+    segments' overlap is long enough to link them.
+
+    Returns the number of marker-frames filled.
+    """
+    from .correspond import _refine, _tri
+    from .triangulate import point_ray_distance
+
+    r = rules or FillRules()
+    C = len(cameras)
+    Rt = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in cameras])
+    centers = np.stack([c.center_m for c in cameras])
+    f = np.array([0.5 * (c.fx + c.fy) for c in cameras])
+    T, M = xyz_m.shape[:2]
+    used = [[np.asarray(u, bool).copy() for u in ex[2]] for ex in extras]
+    filled = 0
+    for _ in range(r.iterations):
+        n_new = 0
+        for t in range(T):
+            miss = np.flatnonzero(~np.isfinite(xyz_m[t, :, 0]))
+            if not len(miss):
+                continue
+            xy_t, d_t = extras[t][0], extras[t][1]
+            for m in miss.tolist():
+                q = predict_track(xyz_m[:, m], t, r)
+                if q is None or not np.isfinite(q).all():
+                    continue
+                pick = []
+                for c in range(C):
+                    if len(d_t[c]) == 0:
+                        continue
+                    dist = point_ray_distance(centers[c], d_t[c], q)
+                    near = np.flatnonzero(dist < r.predict_m)
+                    if len(near) != 1 or (dist < 2 * r.predict_m).sum() != 1 \
+                            or used[t][c][near[0]]:
+                        continue
+                    pick.append((c, int(near[0])))
+                if len(pick) < 2:
+                    continue
+                X = None
+                for _try in range(2):
+                    xy = np.full((C, 1, 2), np.nan)
+                    dd = np.full((C, 3), np.nan)
+                    for c, k in pick:
+                        xy[c, 0] = xy_t[c][k]
+                        dd[c] = d_t[c][k]
+                    mask = np.isfinite(xy[..., 0])
+                    Xc = _tri(Rt, xy, mask)
+                    if refine:
+                        Xc = _refine(Rt, xy, Xc, mask, f)
+                    rd = point_ray_distance(centers, dd, Xc[0])
+                    if np.nanmax(rd) < r.attach_m:
+                        X = Xc[0]
+                        break
+                    if len(pick) < 3:
+                        break
+                    worst = int(np.nanargmax(rd))
+                    pick = [(c, k) for c, k in pick if c != worst]
+                if X is None or not np.linalg.norm(X - q) < r.predict_m:
+                    continue
+                others = np.concatenate([np.delete(xyz_m[t], m, axis=0),
+                                         np.asarray(unlabeled[t]).reshape(-1, 3)])
+                dn = np.linalg.norm(others - X, axis=1)
+                if (np.nan_to_num(dn, nan=np.inf) < 2 * r.predict_m).any():
+                    continue
+                xyz_m[t, m] = X
+                residual_m[t, m] = float(np.sqrt(np.nanmean(rd ** 2)))
+                support[t, m] = int(sum(1 << c for c, _ in pick))
+                for c, k in pick:
+                    used[t][c][k] = True
+                n_new += 1
+        filled += n_new
+        if n_new == 0:
+            break
+    return filled
+
+
 def reconstruct_frames(cameras, frames_uv, seg_rules: SegmentRules | None = None,
                        match_rules: MatchRules | None = None, label_rules=None,
                        start_pose: str = "auto", dt_frames=None, label: bool = True,
-                       progress: bool = False) -> Reconstruction:
+                       progress: bool = False, fill: bool | FillRules = True
+                       ) -> Reconstruction:
     """Labelled 3-D markers of a take.
 
     Parameters
@@ -175,12 +324,16 @@ def reconstruct_frames(cameras, frames_uv, seg_rules: SegmentRules | None = None
         the dots are interpolated along their 2-D tracks to studio time.
     label : bool
         Run the labelling pass (otherwise only unlabelled points).
+    fill : bool or FillRules
+        After labelling, fill labelled markers' missing frames from the dots
+        no point used (:func:`fill_gaps`).
     """
     from .label import LabelRules, label_sequence
 
     t0 = time.perf_counter()
+    extras: list = []
     results, timing, counters = group_frames(cameras, frames_uv, seg_rules, match_rules,
-                                             dt_frames, progress)
+                                             dt_frames, progress, extras)
     T = len(results)
     t1 = time.perf_counter()
     if label:
@@ -201,6 +354,12 @@ def reconstruct_frames(cameras, frames_uv, seg_rules: SegmentRules | None = None
         unl.append(fr.xyz_m[~ok])
         unl_t.append(fr.tids[~ok])
     timing["labelling_s"] = t2 - t1
+    if lab is not None and fill is not False:
+        refine = match_rules.refine if match_rules is not None else True
+        counters["gaps_filled"] = fill_gaps(cameras, xyz, res, sup, unl, extras,
+                                            fill if isinstance(fill, FillRules) else None,
+                                            refine)
+        timing["filling_s"] = time.perf_counter() - t2
     timing["total_s"] = time.perf_counter() - t0
     timing["ms_per_frame"] = 1e3 * timing["total_s"] / max(T, 1)
     return Reconstruction(results, xyz, res, sup, unl, unl_t,

@@ -200,7 +200,10 @@ def test_real_walk_session_toes_labelled(tmp_path):
     ev = evaluate(rec, xyz_t, [cal.camera(c.id) for c in cams], data["frames_uv"])
     assert ev["ghosts"] == 0
     assert ev["right_label_fraction"] >= 0.999
-    assert ev["reconstructed_fraction"] >= 0.99
+    # issue 5 target (99.33 % before the four-camera triples and the offline gap filling)
+    assert ev["reconstructed_fraction"] >= 0.995
+    assert ev["rms_over_floor"] <= 1.1
+    assert rec.counters["gaps_filled"] > 0
 
 
 # -- pipeline ----------------------------------------------------------------
@@ -283,6 +286,61 @@ def test_lone_dots_of_four_cameras_form_a_point_in_one_frame():
     d = np.linalg.norm(fr.xyz_m[:, None] - np.array([[0.1, 0.2, 1.0], [-0.4, 0.1, 0.5]])[None],
                        axis=2)
     assert (d.min(axis=1) < 1e-6).all()
+
+
+def _fill_case(T=12, gap=(5, 7)):
+    """Marker 0 moves fast along x; it is missing (never a point) in frames gap[0]..gap[1]."""
+    from reconstruct_node.offline import rays_of
+
+    cams = ring_rig(3)
+    xyz = np.full((T, 18, 3), np.nan)
+    t = np.arange(T)
+    xyz[:, 0] = np.stack([0.05 * t + 0.002 * t ** 2, 0.1 + 0 * t, 1.0 + 0.01 * t], axis=1)
+    xyz[:, 1] = [0.5, -0.5, 0.3]  # a static marker far away, always a point
+    truth = xyz.copy()
+    rec = xyz.copy()
+    rec[gap[0]:gap[1] + 1, 0] = np.nan
+    extras = []
+    for k in range(T):
+        xy, d, used = [], [], []
+        for cam in cams:
+            x_, d_ = rays_of(cam, cam.project(truth[k, :2]))
+            xy.append(x_)
+            d.append(d_)
+            used.append(np.array([not (gap[0] <= k <= gap[1]), True]))
+        extras.append((xy, d, used))
+    return cams, truth, rec, extras
+
+
+def test_fill_gaps_triangulates_free_dots_at_the_predicted_position():
+    from reconstruct_node.offline import FillRules, fill_gaps
+
+    cams, truth, rec, extras = _fill_case()
+    res = np.full(rec.shape[:2], np.nan)
+    sup = np.zeros(rec.shape[:2], np.int64)
+    unl = [np.zeros((0, 3))] * len(rec)
+    n = fill_gaps(cams, rec, res, sup, unl, extras, FillRules())
+    assert n == 3
+    assert np.abs(rec - truth)[np.isfinite(truth)].max() < 1e-6
+    assert (sup[5:8, 0] == 7).all()  # three cameras
+    # a second free dot near the prediction in every camera: ambiguous, nothing filled
+    cams, truth, rec, extras = _fill_case()
+    from reconstruct_node.offline import rays_of
+
+    for k in (5, 6, 7):
+        xy, d, used = extras[k]
+        for c, cam in enumerate(cams):
+            x2, d2 = rays_of(cam, cam.project(truth[k, :1] + [0.0, 0.0, 0.025]))
+            xy[c] = np.concatenate([xy[c], x2])
+            d[c] = np.concatenate([d[c], d2])
+            used[c] = np.concatenate([used[c], [False]])
+    n = fill_gaps(cams, rec, res, sup, unl, extras, FillRules())
+    assert n == 0 and np.isnan(rec[5:8, 0]).all()
+    # no prediction without labelled frames near enough
+    cams, truth, rec, extras = _fill_case(gap=(3, 10))
+    assert fill_gaps(cams, rec, res, sup, unl, extras, FillRules(max_gap=2, extrapolate=0)) == 0
+    with pytest.raises(ValueError, match="predict_m"):
+        FillRules(predict_m=0)
 
 
 def test_grouper_rejects_camera_without_extrinsics():
