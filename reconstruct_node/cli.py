@@ -85,7 +85,8 @@ def run(args) -> dict:
     md = MarkerData(list(rec.labels), rec.xyz_m, data["rate_hz"], data["first_frame"],
                     rec.residual_m, unl or None, meta={"session": str(reader.path)})
     write_markers(out, md)
-    seen_any = sum(int(len(fr.tids)) for fr in rec.frames)
+    # points of the grouping plus the marker-frames the offline gap filling added
+    seen_any = sum(int(len(fr.tids)) for fr in rec.frames) + int(rec.counters.get("gaps_filled", 0))
     labelled = int(np.isfinite(rec.xyz_m[..., 0]).sum())
     frames_with = np.isfinite(rec.xyz_m[..., 0]).any(axis=1)
     summary = {
