@@ -4,10 +4,15 @@
 :class:`Frame` or None (offline: end of stream; live: no frame now — the camera is lost and being
 retried, see ``source.state``).  Specs:
 
-``v4l2:/dev/videoN``
-    A live camera through OpenCV's V4L2 backend, with FOURCC (GREY, YUYV, MJPG), size, frame rate,
-    exposure and gain set.  The driver's buffer timestamp (``CAP_PROP_POS_MSEC``, CLOCK_MONOTONIC)
-    is converted to CLOCK_REALTIME when present, else the time of arrival is used.
+``v4l2:/dev/videoN`` (default backend)
+    A live camera through the kernel's V4L2 ioctls (:class:`capture_node.v4l2.V4L2Camera`: mmap
+    streaming, pixel format GREY, YUYV or MJPG, size, frame rate, manual exposure, gain).  Each
+    frame carries the driver's buffer sequence number and its timestamp converted to
+    CLOCK_REALTIME (the time of arrival when the driver gives none).
+``v4l2cv:/dev/videoN``
+    The same camera through OpenCV's V4L2 backend (:class:`V4L2Device`): no sequence number, so
+    missed frames are found from the timestamps only.  The fallback for a driver the ioctl
+    backend does not handle.
 ``video:PATH``, ``images:GLOB``
     Offline: frames numbered from 0 in source order, ``t_ns = index / rate``; a frame that cannot
     be read is skipped and counted in the next frame's ``dropped``.
@@ -17,11 +22,15 @@ retried, see ``source.state``).  Specs:
     Frames stored in a session's ``frame/<cam>`` stream.
 
 Live cameras: :class:`LiveSource` wraps a *device* (anything with ``open()``, ``read() ->
-(ok, image, t_ns or None)`` and ``close()``; :class:`V4L2Device` for real cameras, fakes in the
-tests).  A read failure or a stall longer than ``stall_s`` marks the source ``lost``; it is
-reopened with exponential backoff (``BACKOFF_S``) and, when frames come back, the frames missed
-meanwhile are counted from the timestamps (the thesis's missed-frame detection: a gap of ``dt``
-at frame period ``T`` lost ``round(dt / T) - 1`` frames) and the frame counter jumps by as much.
+(ok, image, t_ns or None[, sequence or None[, colour]])`` and ``close()``;
+:class:`capture_node.v4l2.V4L2Camera` or :class:`V4L2Device` for real cameras, fakes in the
+tests).  A :class:`DeviceError` from ``read`` (the device vanished), or no frame for longer than
+``stall_s``, marks the source ``lost``; it is reopened with exponential backoff (``BACKOFF_S``).
+Missed frames are counted from the driver's sequence numbers when the device gives them and they
+continue the previous frame's (``sequence − previous − 1``; a counter that goes back, as after a
+reopen, is a restarted stream), else from the timestamps (the thesis's missed-frame detection: a
+gap of ``dt`` at frame period ``T`` lost ``round(dt / T) - 1`` frames); the frame counter jumps
+by as much, so frames lost during an outage are counted too.
 """
 from __future__ import annotations
 
@@ -332,7 +341,7 @@ class SimSource(FrameSource):
 # live cameras
 # --------------------------------------------------------------------------
 class V4L2Device:
-    """A V4L2 camera through ``cv2.VideoCapture(path, cv2.CAP_V4L2)``.
+    """A V4L2 camera through ``cv2.VideoCapture(path, cv2.CAP_V4L2)`` (``v4l2cv:``, the fallback).
 
     ``read()`` returns ``(ok, image, t_ns)`` with ``t_ns`` the driver's buffer timestamp
     converted to CLOCK_REALTIME (None when the driver gives none).
@@ -406,11 +415,15 @@ class V4L2Device:
 
 
 class LiveSource(FrameSource):
-    """A live camera: reopen with backoff when lost, count missed frames from timestamps.
+    """A live camera: reopen with backoff when lost, count missed frames from the driver's
+    sequence numbers (else timestamps).
 
     Parameters
     ----------
-    device : object with ``open()``, ``read() -> (ok, image, t_ns | None)``, ``close()``
+    device : object with ``open()``, ``read()``, ``close()``
+        ``read() -> (ok, image, t_ns | None)`` or ``(ok, image, t_ns | None, sequence | None)``
+        or ``(ok, gray, t_ns | None, sequence | None, colour | None)``; it may raise
+        :class:`DeviceError` (device gone: the source is lost at once).
     clock : callable returning seconds (monotonic), injectable for tests
     now_ns : callable returning CLOCK_REALTIME ns, injectable for tests
     sleep : callable(seconds)
@@ -432,6 +445,11 @@ class LiveSource(FrameSource):
         self.period_ns = 1e9 / self.rate_hz
         self.index = -1
         self.last_t_ns = None
+        self.last_seq = None
+        self.dropped_total = 0
+        self.seq_drops = 0
+        self.time_drops = 0
+        self.seq_restarts = 0
         self.reopens = 0
         self.lost_events = 0
         self._attempt = 0
@@ -451,12 +469,14 @@ class LiveSource(FrameSource):
             self._schedule_retry(str(e))
             return
         self._open = True
-        self.state = "ok"
-        self._attempt = 0
         self._last_frame_clock = self.clock()
-        if not first:
+        self.last_seq = None  # a reopened device restarts its sequence numbers
+        if first:
+            self.state = "ok"
+            self._attempt = 0
+        else:  # still lost until a frame comes (a camera that opens but stays dark backs off)
             self.reopens += 1
-            log.info("%s: camera back", self.spec)
+            log.info("%s: camera reopened, waiting for frames", self.spec)
 
     def _schedule_retry(self, why: str) -> None:
         delay = self.backoff_s[min(self._attempt, len(self.backoff_s) - 1)]
@@ -484,22 +504,32 @@ class LiveSource(FrameSource):
             self._try_open()
             if not self._open:
                 return None
-        ok, img, t_ns = self.device.read()
+        try:
+            r = self.device.read()
+        except DeviceError as e:  # vanished mid-stream (ENODEV) or failed (EIO)
+            self._lose(str(e))
+            return None
+        ok, img, t_ns = r[0], r[1], r[2]
         if not ok:
             if self.clock() - self._last_frame_clock > self.stall_s:
                 self._lose("no frame for %.1f s (stalled or unplugged)" % self.stall_s)
             else:
                 self.sleep(0.001)
             return None
+        seq = r[3] if len(r) > 3 else None
         self._last_frame_clock = self.clock()
+        if self.state != "ok":
+            self.state = "ok"
+            self._attempt = 0
+            log.info("%s: camera back", self.spec)
         if t_ns is None:
             t_ns = self.now_ns()
-        dropped = 0
-        if self.last_t_ns is not None:
-            gap = (t_ns - self.last_t_ns) / self.period_ns
-            dropped = max(0, int(round(gap)) - 1)
+        dropped = self._count_dropped(int(t_ns), seq)
         self.index += 1 + dropped
         self.last_t_ns = t_ns
+        self.dropped_total += dropped
+        if len(r) > 4:  # the device gave (gray, colour) itself
+            return Frame(self.index, int(t_ns), np.ascontiguousarray(img), dropped, r[4])
         try:
             gray, color = to_gray(img)
         except ValueError as e:
@@ -507,10 +537,53 @@ class LiveSource(FrameSource):
             return Frame(self.index, int(t_ns), np.zeros((0, 0), np.uint8), dropped)
         return Frame(self.index, int(t_ns), np.ascontiguousarray(gray), dropped, color)
 
+    def _count_dropped(self, t_ns: int, seq: int | None) -> int:
+        """Frames missed before this one: from the driver's sequence number when it has one
+        and it continues the previous frame's, else from the timestamps."""
+        by_time = None
+        if self.last_t_ns is not None:
+            by_time = max(0, int(round((t_ns - self.last_t_ns) / self.period_ns)) - 1)
+        last_seq, self.last_seq = self.last_seq, seq
+        if seq is not None and last_seq is not None:
+            step = (int(seq) - last_seq) & 0xFFFFFFFF  # __u32 counter: wraps
+            if 0 < step < 1 << 31:
+                by_seq = step - 1
+                # a counter cannot run faster than time: a jump far beyond what the timestamps
+                # allow is a driver glitch, not lost frames
+                if by_time is None or by_seq <= 2 * by_time + 10:
+                    self.seq_drops += by_seq
+                    return by_seq
+                log.warning("%s: sequence jumped by %d but only %.0f frame periods passed; "
+                            "counting from the timestamps", self.spec, step, by_time + 1)
+            else:  # the counter went back (or repeated): the driver restarted its stream
+                self.seq_restarts += 1
+                log.info("%s: sequence went from %d to %d (stream restarted); counting from "
+                         "the timestamps", self.spec, last_seq, seq)
+        if by_time is None:
+            return 0
+        self.time_drops += by_time
+        return by_time
+
     def close(self) -> None:
         self.device.close()
         self._open = False
         self.state = "ended"
+
+
+def make_v4l2_device(spec: str, width: int, height: int, fps: float, pixel_format: str = "GREY",
+                     exposure: float = -1.0, gain: float = -1.0):
+    """The camera device of a ``v4l2:PATH`` (ioctl backend, the default) or ``v4l2cv:PATH``
+    (OpenCV backend) source, for :class:`LiveSource`."""
+    scheme, _, path = spec.partition(":")
+    if not path:
+        raise InputError(f"source {spec!r}: no device path (e.g. v4l2:/dev/video0)")
+    if scheme == "v4l2":
+        from .v4l2 import V4L2Camera
+
+        return V4L2Camera(path, width, height, fps, pixel_format, exposure, gain)
+    if scheme == "v4l2cv":
+        return V4L2Device(path, width, height, fps, pixel_format, exposure, gain)
+    raise InputError(f"source {spec!r}: not a camera (v4l2:PATH or v4l2cv:PATH)")
 
 
 def open_source(spec: str, *, width: int = 640, height: int = 480, fps: float = 60.0,
@@ -530,15 +603,15 @@ def open_source(spec: str, *, width: int = 640, height: int = 480, fps: float = 
         A camera that cannot be opened.
     """
     if not isinstance(spec, str) or ":" not in spec:
-        raise InputError(f"source {spec!r}: expected v4l2:/dev/videoN, video:PATH, images:GLOB, "
-                         "sim:SPEC or replay:SESSION")
+        raise InputError(f"source {spec!r}: expected v4l2:/dev/videoN, v4l2cv:/dev/videoN, "
+                         "video:PATH, images:GLOB, sim:SPEC or replay:SESSION")
     scheme, _, rest = spec.partition(":")
     rate = float(rate_hz or fps)
     if not rate > 0 or not math.isfinite(rate):
         raise InputError(f"source {spec}: rate must be positive, got {rate}")
-    if scheme == "v4l2":
-        dev = V4L2Device(rest, width, height, fps, pixel_format, exposure, gain)
-        return LiveSource(spec, dev, fps)
+    if scheme in ("v4l2", "v4l2cv"):
+        return LiveSource(spec, make_v4l2_device(spec, width, height, fps, pixel_format,
+                                                 exposure, gain), fps)
     if scheme == "video":
         return VideoSource(rest, rate)
     if scheme == "images":
@@ -547,5 +620,5 @@ def open_source(spec: str, *, width: int = 640, height: int = 480, fps: float = 
         return SimSource(rest, camera, rate, paced=paced, offset_s=time_offset_s)
     if scheme == "replay":
         return ReplaySource(rest, camera, rate_hz)
-    raise InputError(f"source {spec!r}: unknown scheme {scheme!r} (v4l2, video, images, sim, "
-                     "replay)")
+    raise InputError(f"source {spec!r}: unknown scheme {scheme!r} (v4l2, v4l2cv, video, images, "
+                     "sim, replay)")
