@@ -68,6 +68,23 @@ class ReconstructNode:
         self.lost = 0
         self.skipped = 0  # stale frames drained when behind (counted in dropped)
         self.max_backlog = max(1, int(getattr(sec, "max_backlog", 4)))
+        # latency breakdown of the last frames (ms): newest capture -> its message received,
+        # received -> markers published (assembly wait + queue + step)
+        import collections
+
+        self.to_arrival_ms = collections.deque(maxlen=1000)
+        self.in_node_ms = collections.deque(maxlen=1000)
+
+    def breakdown(self) -> dict:
+        """p50/p99 (ms) of the two parts of the latency over the last 1000 frames."""
+        np = self.np
+        out = {}
+        for name, q in (("capture_to_arrival", self.to_arrival_ms), ("in_node", self.in_node_ms)):
+            if q:
+                a = np.fromiter(q, float)
+                out[f"{name}_p50_ms"] = float(np.percentile(a, 50))
+                out[f"{name}_p99_ms"] = float(np.percentile(a, 99))
+        return out
 
     def close(self) -> None:
         self.rec.close()
@@ -95,6 +112,8 @@ class ReconstructNode:
             # stale ones are counted as skipped (status: dropped)
             n_skip = len(ready) - self.max_backlog
             self.skipped += n_skip
+            for k, _ in ready[:n_skip]:
+                self.asm.arrival_ns.pop(k, None)
             ready = ready[n_skip:]
             if self.last_frame is not None:
                 # frames missing before the skipped ones are lost; the skipped are not
@@ -115,6 +134,10 @@ class ReconstructNode:
             pub_ns = time.time_ns() if now_ns is None else now_ns
             payload = markers_payload(fr, self.src, self.seq, pub_ns)
             self.seq += 1
+            arr = self.asm.arrival_ns.pop(k, None)
+            if arr is not None:
+                self.to_arrival_ms.append((arr - t_ns) * 1e-6)
+                self.in_node_ms.append((pub_ns - arr) * 1e-6)
             out.append((markers_topic(self.studio), payload, pub_ns - t_ns))
         return out
 
@@ -189,9 +212,11 @@ def main(argv: list[str] | None = None) -> int:
                 hb.error(e)
                 log.exception("frame failed")
             hb.dropped = node.asm.counters["late"] + node.lost + node.skipped
-            hb.extra = {"frames": node.seq, "incomplete": node.asm.counters["incomplete"],
-                        "late": node.asm.counters["late"], "lost": node.lost,
-                        "skipped": node.skipped}
+            if time.monotonic() >= hb._next:  # the extras only when the heartbeat is due
+                hb.extra = {"frames": node.seq,
+                            "incomplete": node.asm.counters["incomplete"],
+                            "late": node.asm.counters["late"], "lost": node.lost,
+                            "skipped": node.skipped, **node.breakdown()}
             hb.publish_if_due(pub)
     finally:
         hb.state = "stopped"

@@ -63,6 +63,7 @@ class FrameAssembler:
         self.next_index: int | None = None  # smallest index not yet released
         self.counters = {"late": 0, "duplicate": 0, "off_grid": 0, "incomplete": 0,
                          "unknown_camera": 0}
+        self.arrival_ns: dict[int, int] = {}  # released frame -> arrival of its newest message
         self.offset_frames = np.zeros(len(self.cam_ids))  # running mean, timestamp mode
         self._n_off = np.zeros(len(self.cam_ids))
 
@@ -96,6 +97,7 @@ class FrameAssembler:
             self.counters["duplicate"] += 1
             return
         slot["msgs"][cam] = msg
+        slot["last"] = now_ns  # arrival of the newest message (latency breakdown)
 
     def ready(self, now_ns: int) -> list[tuple[int, dict]]:
         """Frames to process now, in order: complete ones, and those waited for long enough."""
@@ -111,6 +113,7 @@ class FrameAssembler:
                     self.counters["incomplete"] += 1
                 del self.pending[k]
                 self.next_index = k + 1
+                self.arrival_ns[k] = slot.get("last", slot["first"])
                 out.append((k, slot["msgs"]))
             else:
                 break

@@ -1,20 +1,33 @@
-"""Live soak of ``reconstruct-node``: 4 camera streams replayed at the studio rate, markers timed.
+"""Live soak of ``reconstruct-node``: 4 camera streams at the studio rate, every ``markers/`` timed.
 
-``python -m reconstruct_node.soak --seconds 300 [--cameras 4] [--json F]`` simulates
-the dots of the demo's walk (``builtin:walk``, default rig: 160° arc, body
-occlusion, 0.1 px noise), starts ``reconstruct-node`` as its own process on free
-ports, publishes every camera's ``dots/`` at 60 Hz (looping the take, frame
-counters increasing, a trigger so frames align), and records each
-``markers/`` message's ``latency_ns`` (publish − newest capture) and the
-node's last ``status/reconstruct``.  Prints progress every 10 s to stderr and
-a JSON summary (p50/p99/max latency, frames sent/received, skipped/lost) to
-stdout; with ``--png`` also a latency plot.
+``python -m reconstruct_node.soak --seconds 300 [--source capture|replay] [--json F] [--png F]``
+
+``--source capture`` (the default, the issue's "alongside 4 capture nodes"): four
+real ``capture-node`` processes render and detect the demo's walk live (``sim:
+builtin:walk`` seed 7, the default 160° arc rig, 640×480 at 60 Hz, one shared
+``epoch_ns`` so they watch the same scene, as ``lumocap demo`` does) and
+``reconstruct-node`` (its own process, true rig calibration, timestamp sync)
+reconstructs them.  The latency is the node's ``latency_ns`` = publish time −
+newest contributing capture ``t_ns`` (the frame's exposure time), so it includes
+the capture nodes' own detect-and-publish delay.
+
+``--source replay``: the dots of the same walk simulated once (0.1 px noise,
+occlusion) and published by this process for all cameras at once, looping the
+take, with a trigger (no capture nodes; the node's own cost only).
+
+The soak also listens to the cameras' ``dots/`` (frames sent per camera) and to
+every ``status/`` (the node's ``skipped``/``lost``/``late``/``incomplete`` and its
+latency breakdown, the capture nodes' own latency).  It prints progress every
+10 s to stderr and a final JSON summary to stdout (p50/p99/max latency, per-minute
+p99, frames sent/received, skipped/lost, load average); ``--json``/``--png`` write
+it and a latency plot.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -22,6 +35,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+WALK_SEED = 7
 
 
 def _status(payload: bytes) -> dict:
@@ -36,18 +51,154 @@ def _status(payload: bytes) -> dict:
     return m
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--cameras", type=int, default=4)
-    ap.add_argument("--take-seconds", type=float, default=20.0)
-    ap.add_argument("--rate", type=float, default=60.0)
-    ap.add_argument("--json")
-    ap.add_argument("--png")
-    args = ap.parse_args(argv)
+def _env() -> dict:
+    root = str(Path(__file__).resolve().parents[1])
+    pp = os.environ.get("PYTHONPATH")
+    return dict(os.environ, PYTHONUNBUFFERED="1",
+                PYTHONPATH=root + (os.pathsep + pp if pp else ""))
 
+
+class _Log:
+    """Everything received: markers latency/time, dots per camera, last status per node."""
+
+    def __init__(self, t0_ns: int):
+        self.t0_ns = t0_ns
+        self.lat: list[float] = []
+        self.recv_s: list[float] = []
+        self.dots: dict[str, set] = {}
+        self.status: dict[str, dict] = {}
+        self.load: list[float] = []
+
+    def take(self, got) -> None:
+        from common.messages import decode
+
+        if got is None:
+            return
+        tp, payload = got
+        if tp.startswith("markers/"):
+            m = decode(payload, "markers")
+            self.lat.append(m["latency_ns"] / 1e6)
+            self.recv_s.append((time.time_ns() - self.t0_ns) * 1e-9)
+        elif tp.startswith("dots/"):
+            m = decode(payload, "dots")
+            self.dots.setdefault(m["cam"], set()).add(int(m["frame"]))
+        elif tp.startswith("status/"):
+            s = _status(payload)
+            self.status[s["src"]] = s
+
+
+def _studio(tmp: Path, cams, ports, node_port, rate, source_specs) -> Path:
     from common.calibration import Calibration, save_calibration
-    from common.messages import decode, encode
+
+    save_calibration(Calibration(cams), tmp / "cal.toml")
+    lines = ["[studio]", 'name = "soak"', f"rate_hz = {rate}", ""]
+    for i, c in enumerate(cams):
+        lines += ["[[camera]]", f'id = "{c.id}"', f'source = "{source_specs[i]}"',
+                  f'publish = "tcp://127.0.0.1:{ports[i]}"', f"fps = {rate:g}", ""]
+    lines += ["[reconstruct]", f'publish = "tcp://127.0.0.1:{node_port}"',
+              f'calibration = "{tmp / "cal.toml"}"']
+    (tmp / "studio.toml").write_text("\n".join(lines) + "\n")
+    return tmp / "studio.toml"
+
+
+def _start_node(studio: Path, seconds: float, tmp: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "reconstruct_node", "--config", str(studio),
+                             "--max-seconds", str(seconds)],
+                            stdout=open(tmp / "reconstruct-node.log", "w"),
+                            stderr=subprocess.STDOUT, env=_env())
+
+
+def _wait_status(sub, log: _Log, node: str, proc, timeout_s: float) -> None:
+    t_end = time.monotonic() + timeout_s
+    while node not in log.status and time.monotonic() < t_end:
+        log.take(sub.recv(200))
+        if proc.poll() is not None:
+            raise SystemExit(f"{node} exited ({proc.returncode})")
+    if node not in log.status:
+        raise SystemExit(f"{node}: no status within {timeout_s:.0f} s")
+
+
+def _progress(log: _Log, t_s: float, total_s: float, sent: int) -> None:
+    a = np.array(log.lat[-600:]) if log.lat else np.array([np.nan])
+    st = log.status.get("reconstruct", {})
+    print(f"soak {t_s:.0f}/{total_s:.0f} s: {len(log.lat)}/{sent} markers, last-10s p50 "
+          f"{np.median(a):.2f} ms p99 {np.percentile(a, 99):.2f} ms; skipped "
+          f"{st.get('skipped')} lost {st.get('lost')} incomplete {st.get('incomplete')}; "
+          f"load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
+
+
+def run_capture(args, tmp: Path, log_holder: list) -> dict:
+    """4 capture-node processes (sim: walk) -> reconstruct-node; the soak listens."""
+    from common.sim.rig import default_rig
+    from common.transport import Subscriber, free_port
+
+    cams = default_rig(args.cameras).cameras
+    ports = [free_port() for _ in cams]
+    node_port = free_port()
+    specs = [f"sim:builtin:walk?seconds={args.seconds + 60:g}&seed={WALK_SEED}"
+             f"&cameras={args.cameras}&epoch_ns=EPOCH" for _ in cams]
+    procs: dict[str, subprocess.Popen] = {}
+    sub = Subscriber([f"tcp://127.0.0.1:{node_port}"] + [f"tcp://127.0.0.1:{p}" for p in ports],
+                     ["markers/", "status/", "dots/"])
+    try:
+        # the node first (its subscribers connect before the cameras publish), then the
+        # cameras with scene time 0 far enough ahead for them to load their kernels
+        studio0 = _studio(tmp, cams, ports, node_port, args.rate, [s.replace("EPOCH", "0")
+                                                                  for s in specs])
+        procs["reconstruct"] = _start_node(studio0, args.seconds + args.startup + 60, tmp)
+        log = _Log(time.time_ns())
+        log_holder.append(log)
+        _wait_status(sub, log, "reconstruct", procs["reconstruct"], 300)
+        epoch_ns = time.time_ns() + int(args.startup * 1e9)
+        studio = _studio(tmp, cams, ports, node_port, args.rate,
+                         [s.replace("EPOCH", str(epoch_ns)) for s in specs])
+        for c in cams:
+            procs[c.id] = subprocess.Popen(
+                [sys.executable, "-m", "capture_node", "--config", str(studio), "--camera", c.id],
+                stdout=open(tmp / f"capture-{c.id}.log", "w"), stderr=subprocess.STDOUT,
+                env=_env())
+        log.t0_ns = epoch_ns
+        t_stop = epoch_ns + int(args.seconds * 1e9)
+        next_report = 10.0
+        while time.time_ns() < t_stop:
+            log.take(sub.recv(100))
+            t_s = (time.time_ns() - epoch_ns) * 1e-9
+            if t_s >= next_report:
+                log.load.append(os.getloadavg()[0])
+                sent = max((len(v) for v in log.dots.values()), default=0)
+                _progress(log, t_s, args.seconds, sent)
+                next_report += 10.0
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                raise SystemExit(f"exited early: {dead} (logs in {tmp})")
+        # stop the cameras, then let the node publish what it holds and its last status
+        for c in cams:
+            procs[c.id].send_signal(signal.SIGINT)
+        t_end = time.monotonic() + 3
+        while time.monotonic() < t_end:
+            log.take(sub.recv(100))
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs.values():
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        sub.close()
+    sent = max((len(v) for v in log.dots.values()), default=0)
+    caps = {n: {k: s.get(k) for k in ("latency_p50_ms", "latency_p99_ms", "dropped", "frames")}
+            for n, s in log.status.items() if n.startswith("capture")}
+    return {"source": "capture", "frames_sent": sent,
+            "frames_sent_per_camera": {k: len(v) for k, v in sorted(log.dots.items())},
+            "capture_nodes": caps}
+
+
+def run_replay(args, tmp: Path, log_holder: list) -> dict:
+    """This process publishes the simulated dots of every camera at once (looping the take)."""
+    from common.messages import encode
     from common.sim.actors import make_actor
     from common.sim.rig import default_rig
     from common.transport import Publisher, Subscriber, free_port
@@ -55,38 +206,24 @@ def main(argv=None) -> int:
     from .simdots import project_dots
 
     cams = default_rig(args.cameras).cameras
-    xyz = make_actor("builtin:walk", seconds=args.take_seconds, rate_hz=args.rate, rng=7).xyz_m
+    xyz = make_actor("builtin:walk", seconds=args.take_seconds, rate_hz=args.rate,
+                     rng=WALK_SEED).xyz_m
     frames, _ = project_dots(cams, xyz, noise_px=0.1, occlude=True, seed=1)
-    tmp = Path(tempfile.mkdtemp(prefix="recon-soak-"))
     ports = [free_port() for _ in cams]
     node_port = free_port()
-    save_calibration(Calibration(cams), tmp / "cal.toml")
-    lines = ["[studio]", 'name = "soak"', f"rate_hz = {args.rate}", ""]
-    for i, c in enumerate(cams):
-        lines += ["[[camera]]", f'id = "{c.id}"', 'source = "sim:x"',
-                  f'publish = "tcp://127.0.0.1:{ports[i]}"', ""]
-    lines += ["[reconstruct]", f'publish = "tcp://127.0.0.1:{node_port}"',
-              f'calibration = "{tmp / "cal.toml"}"']
-    (tmp / "studio.toml").write_text("\n".join(lines) + "\n")
+    studio = _studio(tmp, cams, ports, node_port, args.rate, ["sim:x"] * len(cams))
     pubs = [Publisher(f"tcp://127.0.0.1:{p}") for p in ports]
     sub = Subscriber([f"tcp://127.0.0.1:{node_port}"], ["markers/", "status/"])
-    proc = subprocess.Popen([sys.executable, "-m", "reconstruct_node", "--config",
-                             str(tmp / "studio.toml"), "--max-seconds", str(args.seconds + 60)],
-                            stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    lat, recv_t, status = [], [], None
+    proc = _start_node(studio, args.seconds + 60, tmp)
     sent = 0
     try:
-        t_end = time.monotonic() + 60
-        while status is None and time.monotonic() < t_end:
-            got = sub.recv(200)
-            if got and got[0].startswith("status/"):
-                status = _status(got[1])
-            if proc.poll() is not None:
-                raise SystemExit("reconstruct-node exited")
+        log = _Log(time.time_ns())
+        log_holder.append(log)
+        _wait_status(sub, log, "reconstruct", proc, 300)
         time.sleep(0.3)
         period = 1.0 / args.rate
         t0 = time.monotonic()
+        log.t0_ns = time.time_ns()
         n = int(args.seconds * args.rate)
         next_report = 10.0
         for k in range(n):
@@ -95,12 +232,7 @@ def main(argv=None) -> int:
                 dt = target - time.monotonic()
                 got = sub.recv(max(0, int(dt * 1000))) if dt > 0.001 else sub.recv(0)
                 if got is not None:
-                    if got[0].startswith("markers/"):
-                        m = decode(got[1], "markers")
-                        lat.append(m["latency_ns"] / 1e6)
-                        recv_t.append(time.monotonic() - t0)
-                    else:
-                        status = _status(got[1])
+                    log.take(got)
                     continue
                 if time.monotonic() >= target:
                     break
@@ -114,59 +246,87 @@ def main(argv=None) -> int:
                     height=cam.height, dots=d, dropped=0, trigger=0))
             sent += 1
             if k * period >= next_report:
-                a = np.array(lat[-600:]) if lat else np.array([np.nan])
-                print(f"soak {k * period:.0f}/{args.seconds:.0f} s: {len(lat)}/{sent} markers, "
-                      f"last-10s p50 {np.median(a):.2f} ms p99 {np.percentile(a, 99):.2f} ms",
-                      file=sys.stderr)
+                log.load.append(os.getloadavg()[0])
+                _progress(log, k * period, args.seconds, sent)
                 next_report += 10.0
         t_end = time.monotonic() + 3
         while time.monotonic() < t_end:
-            got = sub.recv(100)
-            if got is None:
-                continue
-            if got[0].startswith("markers/"):
-                lat.append(decode(got[1], "markers")["latency_ns"] / 1e6)
-                recv_t.append(time.monotonic() - t0)
-            else:
-                status = _status(got[1])
+            log.take(sub.recv(100))
     finally:
-        proc.terminate()
+        proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(10)
+            proc.wait(15)
         except subprocess.TimeoutExpired:
             proc.kill()
+            proc.wait(5)
         for p in pubs:
             p.close()
         sub.close()
-    a = np.array(lat)
-    out = {"seconds": args.seconds, "cameras": len(cams), "rate_hz": args.rate,
-           "frames_sent": sent, "markers_received": len(lat),
+    return {"source": "replay", "frames_sent": sent}
+
+
+def summary(args, log: _Log, extra: dict) -> dict:
+    a = np.array(log.lat) if log.lat else np.array([np.nan])
+    rt = np.array(log.recv_s)
+    per_min = []
+    for i in range(int(np.ceil(args.seconds / 60))):
+        sel = (rt >= 60 * i) & (rt < 60 * (i + 1))
+        if sel.any():
+            per_min.append(round(float(np.percentile(a[sel], 99)), 2))
+    st = log.status.get("reconstruct")
+    keys = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late", "incomplete",
+            "capture_to_arrival_p50_ms", "capture_to_arrival_p99_ms", "in_node_p50_ms",
+            "in_node_p99_ms")
+    out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate, **extra,
+           "markers_received": len(log.lat),
+           "frames_not_published": extra["frames_sent"] - len(log.lat),
            "latency_p50_ms": float(np.median(a)), "latency_p99_ms": float(np.percentile(a, 99)),
-           "latency_max_ms": float(a.max()),
-           "per_minute_p99_ms": [float(np.percentile(a[(np.array(recv_t) >= 60 * i)
-                                                        & (np.array(recv_t) < 60 * (i + 1))], 99))
-                                 for i in range(int(np.ceil(args.seconds / 60)))
-                                 if ((np.array(recv_t) >= 60 * i)
-                                     & (np.array(recv_t) < 60 * (i + 1))).any()],
-           "status": {k: status.get(k) for k in ("dropped", "rejected", "errors", "frames",
-                                                  "skipped", "lost", "late", "incomplete")}
-           if status else None}
-    print(json.dumps(out, indent=1, default=str))
+           "latency_max_ms": float(np.max(a)), "per_minute_p99_ms": per_min,
+           "status": {k: st.get(k) for k in keys} if st else None,
+           "load_avg_1min": {"mean": float(np.mean(log.load)) if log.load else None,
+                             "max": float(np.max(log.load)) if log.load else None,
+                             "end": os.getloadavg()[0]}}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--source", choices=("capture", "replay"), default="capture",
+                    help="4 capture-node processes (default) or dots replayed by the soak")
+    ap.add_argument("--cameras", type=int, default=4)
+    ap.add_argument("--take-seconds", type=float, default=20.0, help="replay: take length")
+    ap.add_argument("--startup", type=float, default=15.0,
+                    help="capture: seconds the capture nodes get before scene time 0")
+    ap.add_argument("--rate", type=float, default=60.0)
+    ap.add_argument("--json")
+    ap.add_argument("--png")
+    args = ap.parse_args(argv)
+    tmp = Path(tempfile.mkdtemp(prefix="recon-soak-"))
+    holder: list = []
+    extra = (run_capture if args.source == "capture" else run_replay)(args, tmp, holder)
+    out = summary(args, holder[0], extra)
+    out["logs"] = str(tmp)
+    text = json.dumps(out, indent=1, default=str)
+    print(text)
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1, default=str))
+        Path(args.json).write_text(text)
     if args.png:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
+        log = holder[0]
         fig, ax = plt.subplots(figsize=(8, 3))
-        ax.plot(recv_t, a, ".", ms=1)
+        ax.plot(log.recv_s, log.lat, ".", ms=1)
         ax.set_yscale("log")
+        ax.axhline(5.0, color="r", lw=0.8)
         ax.set_xlabel("s")
         ax.set_ylabel("latency (ms)")
-        ax.set_title(f"reconstruct-node soak: p50 {out['latency_p50_ms']:.2f} ms, "
-                     f"p99 {out['latency_p99_ms']:.2f} ms")
+        ax.set_title(f"reconstruct-node soak ({args.source}): p50 {out['latency_p50_ms']:.2f} "
+                     f"ms, p99 {out['latency_p99_ms']:.2f} ms, {out['markers_received']}/"
+                     f"{out['frames_sent']} frames")
         fig.tight_layout()
         fig.savefig(args.png, dpi=100)
     return 0
