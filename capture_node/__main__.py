@@ -13,9 +13,11 @@ The per-frame work is :func:`capture_node.pipeline.step`; this module is the pol
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import sys
 import time
+from array import array
 
 from common.errors import DeviceError, InputError
 
@@ -25,6 +27,13 @@ DEFAULT_ENDPOINT = "tcp://127.0.0.1:5551"
 LOST_POLL_S = 0.05
 #: frames a (paced) camera buffers before it overwrites the oldest (V4L2 buffer count)
 BUFFERS = 4
+#: young-generation collections are run after a frame is published, once this many objects
+#: were allocated (CPython's own default threshold), every GC_FULL_EVERY-th one a full one
+GC_YOUNG = 700
+GC_FULL_EVERY = 100
+#: timer slack of the node (ns): sleeps to a frame's due time end within ~this much of it
+#: (Linux's default is 50 us)
+TIMER_SLACK_NS = 1000
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop", action="store_true", help="with --pace: start again at the end")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after S seconds (0: never)")
     p.add_argument("--no-trigger", action="store_true", help="ignore the [trigger] section")
+    p.add_argument("--latency-log", metavar="NPY",
+                   help="write every published frame's (t_ns, capture->publish ns) here at exit "
+                   "(int64 (N, 2) .npy; the soak reads it)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -123,15 +135,18 @@ class PacedSource:
         self.k = 0
         self.lost = 0
         self.t0 = None  # the clock starts at the first read (after the kernels are loaded)
-
-    def read(self):
         from .sources import Frame
 
+        self._Frame = Frame
+
+    def read(self):
+        Frame = self._Frame
+        now = time.time_ns()
         if self.t0 is None:
-            self.t0 = time.time_ns()
+            self.t0 = now
         # a camera keeps BUFFERS frames: a node further behind than that loses the oldest
-        behind = int((time.time_ns() - self.t0) * self.fps * 1e-9) - self.k
-        lost = max(0, behind - BUFFERS + 1)
+        behind = int((now - self.t0) * self.fps * 1e-9) - self.k
+        lost = behind - BUFFERS + 1 if behind >= BUFFERS else 0
         if self.frames is not None:
             self.k += lost
             f0 = self.frames[self.k % len(self.frames)]
@@ -149,9 +164,9 @@ class PacedSource:
             f.dropped += lost  # the source's own frame counter is kept (replay: ground truth)
         self.lost += lost
         due = self.t0 + int(round(self.k * 1e9 / self.fps))
-        wait = (due - time.time_ns()) * 1e-9
+        wait = due - time.time_ns()
         if wait > 0:
-            time.sleep(wait)
+            time.sleep(wait * 1e-9)
         f.t_ns = due
         self.k += 1
         return f
@@ -212,11 +227,23 @@ def run(args) -> int:
     state.detector.detect(np.zeros((h, w), np.uint8))
     end = time.monotonic() + args.seconds if args.seconds > 0 else None
     log.info("%s: %s -> %s (%dx%d @ %.0f Hz)", node, s.source, s.publish, w, h, s.fps)
-    lat_ms = []
+    lat_ns = array("q")  # capture->publish of every published frame
+    t_log = array("q") if args.latency_log else None
+    _set_timer_slack(TIMER_SLACK_NS)
+    # everything allocated so far lives as long as the node: out of the collector's sight, so
+    # that a full collection scans only what the loop allocates (~1 ms, not ~50 ms)
+    gc.collect()
+    gc.freeze()
+    gc.disable()  # collections run in the loop, after a frame is published
+    n_young = 0
+    send = pub.send
     try:
         while not stop.is_set():
             if end is not None and time.monotonic() >= end:
                 break
+            if gc.get_count()[0] >= GC_YOUNG:  # after the last frame's send, before the wait
+                n_young += 1
+                gc.collect(2 if n_young % GC_FULL_EVERY == 0 else 0)
             try:
                 frame = src.read()
             except Exception as e:  # a source bug must not kill the node
@@ -240,32 +267,56 @@ def run(args) -> int:
                 state.pending_dropped += 1
                 continue
             for tp, payload in msgs:
-                pub.send(tp, payload)
+                send(tp, payload)
             if msgs:
-                lat = (time.time_ns() - frame.t_ns) * 1e-6
-                hb.item(lat)
-                lat_ms.append(lat)
-            hb.state = "ok" if src.state == "ok" else src.state
+                # honest capture->publish: from the frame's capture (due) time to after the send
+                lat = time.time_ns() - frame.t_ns
+                lat_ns.append(lat)
+                if t_log is not None:
+                    t_log.append(frame.t_ns)
+                hb.item(lat * 1e-6)
+            # housekeeping after the frame is out
+            hb.state = src.state
             _status(hb, pub, state, trig)
         hb.state = "ended" if src.state == "ended" else "stopped"
         _status(hb, pub, state, trig, force=True)
         time.sleep(0.05)
     finally:
+        gc.enable()
         src.close()
         if trig is not None:
             trig.close()
         pub.close()
-    if lat_ms:
-        a = np.asarray(lat_ms)
-        log.info("%s: %d frames, dropped %d, bad %d, latency p50 %.3f ms p99 %.3f ms", node,
-                 state.n_frames, state.dropped_total, state.bad_frames,
-                 np.percentile(a, 50), np.percentile(a, 99))
+    if lat_ns:
+        a = np.frombuffer(lat_ns, np.int64) * 1e-6
+        log.info("%s: %d frames, dropped %d, bad %d, latency p50 %.3f ms p99 %.3f ms max %.3f ms",
+                 node, state.n_frames, state.dropped_total, state.bad_frames,
+                 np.percentile(a, 50), np.percentile(a, 99), a.max())
+    if t_log is not None:
+        np.save(args.latency_log, np.stack([np.frombuffer(t_log, np.int64),
+                                            np.frombuffer(lat_ns, np.int64)], axis=1))
     print(f"{node}: {state.n_frames} frames, {state.n_dots} dots, dropped {state.dropped_total}, "
           f"bad frames {state.bad_frames}, overflow {state.overflow_total}", file=sys.stderr)
     return 0
 
 
+def _set_timer_slack(ns: int) -> None:
+    """Linux: the node's sleeps end within ``ns`` of their deadline (prctl PR_SET_TIMERSLACK)."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) != 0:  # PR_SET_TIMERSLACK
+            log.debug("prctl(PR_SET_TIMERSLACK) failed: errno %d", ctypes.get_errno())
+    except (OSError, AttributeError) as e:
+        log.debug("no timer slack setting: %s", e)
+
+
 def _status(hb, pub, state, trig, force=False) -> None:
+    if not force and not hb.is_due():
+        return
     hb.dropped = state.dropped_total + state.bad_frames
     hb.rejected = state.bad_frames
     hb.extra = {"overflow": int(state.overflow_total),

@@ -286,7 +286,8 @@ def test_node_process_publishes_and_stops_on_sigterm(tmp_path, endpoint, spawn_c
     ep = endpoint()
     p = spawn_cli("--camera", "c1", "--source", f"images:{tmp_path}/img/*.png", "--width",
                   "160", "--height", "120", "--fps", "100", "--pace", "--loop", "--publish", ep,
-                  "--frames", "jpeg", "--frame-decimate", "10", module="capture_node")
+                  "--frames", "jpeg", "--frame-decimate", "10", "--latency-log",
+                  tmp_path / "lat.npy", module="capture_node")
     got = _collect(ep, 30, until=lambda o: sum(t == "dots/c1" for t, _ in o) >= 150
                    and any(t.startswith("status/") for t, _ in o))
     assert p.poll() is None, p.stderr.read()
@@ -299,6 +300,14 @@ def test_node_process_publishes_and_stops_on_sigterm(tmp_path, endpoint, spawn_c
     status = [m for t, m in got if t == "status/capture-c1"]
     assert status and status[-1]["state"] == "ok" and status[-1]["role"] == "capture"
     assert any(t == "frame/c1" for t, _ in got)
+    # the latency log: every published frame's due time (on the 10 ms grid) and its
+    # capture->publish time (positive, the same frames the exit line counts)
+    log = np.load(tmp_path / "lat.npy")
+    assert log.dtype == np.int64 and log.shape[1] == 2 and len(log) >= len(dots)
+    assert np.all(np.diff(log[:, 0]) > 0) and np.all(log[:, 1] > 0)
+    steps = np.diff(log[:, 0]) / 10_000_000
+    assert np.allclose(steps, np.round(steps), atol=1e-6)
+    assert f"capture-c1: {len(log)} frames" in p.stderr.read()
 
 
 def test_node_with_missing_camera_reports_lost(tmp_path, endpoint, spawn_cli):
@@ -409,3 +418,24 @@ def test_heartbeat_is_due_agrees_with_due():
     assert hb.is_due(t) and hb.due(t) is not None
     assert not hb.is_due(t + 0.5) and hb.due(t + 0.5) is None
     assert hb.is_due(t + 1.0) and hb.due(t + 1.0) is not None
+
+
+def test_paced_source_keeps_four_buffers_and_stamps_due_times(tmp_path):
+    """A paced offline source is a camera: frames on the 1/fps grid, a reader more than
+    BUFFERS frames late loses the oldest ones (counted in ``dropped``), then catches up."""
+    from capture_node.__main__ import BUFFERS, PacedSource
+
+    _write_images(tmp_path / "img", 3, np.random.default_rng(8))
+    src = PacedSource(open_source(f"images:{tmp_path}/img/*.png", width=160, height=120,
+                                  fps=50, rate_hz=50), 50, loop=True)
+    f0 = src.read()
+    assert f0.index == 0 and f0.dropped == 0 and f0.t_ns == src.t0
+    time.sleep(0.3)  # 15 frame periods
+    late = src.read()
+    gap = late.index - f0.index - 1
+    assert gap >= 15 - BUFFERS - 3 and late.dropped == gap and src.lost == gap
+    assert late.t_ns == src.t0 + round(late.index * 1e9 / 50)
+    nxt = src.read()
+    assert nxt.index == late.index + 1 and nxt.dropped == 0
+    assert time.time_ns() >= nxt.t_ns  # never delivered before it is due
+    assert nxt.image is src.frames[nxt.index % 3].image  # pre-loaded, no copy per frame
