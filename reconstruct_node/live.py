@@ -140,7 +140,7 @@ def _anatomy_job(xyz: np.ndarray, start_pose: str) -> tuple[np.ndarray, float]:
 
 def _worker_init() -> None:
     try:
-        os.nice(10)  # the worker must not take the CPU from the frame loop
+        os.nice(5)  # the worker must not take the CPU from the frame loop
     except OSError:
         pass
 
