@@ -79,6 +79,22 @@ class Frame:
     color: np.ndarray | None = None
 
 
+class LazyColorFrame(Frame):
+    """A :class:`Frame` whose ``color`` is made on first use from a zero-argument callable
+    (a live camera's BGR image is needed only for the frames published on ``frame/<cam>``)."""
+
+    @property
+    def color(self):
+        c = self.__dict__.get("_color")
+        if callable(c):
+            c = self.__dict__["_color"] = c()
+        return c
+
+    @color.setter
+    def color(self, value):
+        self.__dict__["_color"] = value
+
+
 def to_gray(img: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """(gray, colour or None) of an OpenCV image (gray, BGR or BGRA)."""
     if img.ndim == 2:
@@ -422,7 +438,8 @@ class LiveSource(FrameSource):
     ----------
     device : object with ``open()``, ``read()``, ``close()``
         ``read() -> (ok, image, t_ns | None)`` or ``(ok, image, t_ns | None, sequence | None)``
-        or ``(ok, gray, t_ns | None, sequence | None, colour | None)``; it may raise
+        or ``(ok, gray, t_ns | None, sequence | None, colour)`` with ``colour`` None, a BGR
+        image or a zero-argument callable making it (:class:`LazyColorFrame`); it may raise
         :class:`DeviceError` (device gone: the source is lost at once).
     clock : callable returning seconds (monotonic), injectable for tests
     now_ns : callable returning CLOCK_REALTIME ns, injectable for tests
@@ -528,8 +545,9 @@ class LiveSource(FrameSource):
         self.index += 1 + dropped
         self.last_t_ns = t_ns
         self.dropped_total += dropped
-        if len(r) > 4:  # the device gave (gray, colour) itself
-            return Frame(self.index, int(t_ns), np.ascontiguousarray(img), dropped, r[4])
+        if len(r) > 4:  # the device gave (gray, colour or a maker of it) itself
+            cls = LazyColorFrame if callable(r[4]) else Frame
+            return cls(self.index, int(t_ns), np.ascontiguousarray(img), dropped, r[4])
         try:
             gray, color = to_gray(img)
         except ValueError as e:

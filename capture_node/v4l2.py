@@ -196,6 +196,7 @@ V4L2_BUF_FLAG_TIMESTAMP_MASK = 0x0000E000
 V4L2_BUF_FLAG_TIMESTAMP_UNKNOWN = 0x00000000
 V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC = 0x00002000
 V4L2_BUF_FLAG_TIMESTAMP_COPY = 0x00004000
+V4L2_BUF_FLAG_TSTAMP_SRC_SOE = 0x00010000
 V4L2_CTRL_FLAG_DISABLED = 0x0001
 V4L2_CTRL_FLAG_READ_ONLY = 0x0004
 
@@ -412,6 +413,7 @@ class V4L2Camera:
         self.bytesperline = 0
         self.sizeimage = 0
         self.actual_fps = None
+        self.timestamp_source = ""
         self.warnings: list[str] = []
         # counts
         self.frames = 0
@@ -629,7 +631,8 @@ class V4L2Camera:
 
     # ---------------------------------------------------------------- frames
     def read(self):
-        """``(ok, gray, t_ns, sequence, colour)`` of the next frame.
+        """``(ok, gray, t_ns, sequence, colour)`` of the next frame (``colour``: None or a
+        zero-argument callable making the BGR image, see :meth:`_decode`).
 
         ``ok`` False (everything else None) when no frame came within ``timeout_s`` or the
         buffer was corrupt (``V4L2_BUF_FLAG_ERROR``, short or undecodable: requeued, counted in
@@ -674,47 +677,48 @@ class V4L2Camera:
             log.warning("v4l2:%s: %s", self.path, self.last_error)
             return none
         ts = int(b.timestamp.tv_sec) * 1_000_000_000 + int(b.timestamp.tv_usec) * 1000
+        self.timestamp_source = ("start of exposure" if b.flags & V4L2_BUF_FLAG_TSTAMP_SRC_SOE
+                                 else "end of frame")
         t_ns = buffer_time_to_realtime(ts, int(b.flags), self.clocks)
         self.frames += 1
         return True, gray, t_ns, int(b.sequence), color
 
     def _decode(self, view: np.ndarray, used: int):
-        """(gray, colour or None) of a buffer's bytes, copied out; (None, None) if corrupt."""
+        """(gray, colour) of a buffer's bytes, copied out; (None, None) if corrupt.
+
+        The colour image (BGR) is None without ``color``, else a zero-argument callable that
+        makes it from a private copy of the buffer: the node needs it only for the frames it
+        publishes on ``frame/<cam>`` (decimated), so the conversion is not paid on every frame.
+        """
+        import cv2
+
         w, h, bpl = self.width, self.height, self.bytesperline
         if self.pixel_format == "MJPG":
-            import cv2
-
             data = view[:used].copy() if 0 < used <= len(view) else None
-            img = None
-            if data is not None:
-                flag = cv2.IMREAD_COLOR if self.color else cv2.IMREAD_GRAYSCALE
-                img = cv2.imdecode(data, flag)
-            if img is None or img.shape[:2] != (h, w):
-                self.last_error = (f"undecodable or wrong-size MJPG frame ({used} bytes)"
-                                   if img is None else f"MJPG frame of {img.shape[1]}x"
-                                   f"{img.shape[0]}, configured {w}x{h}")
+            img = None if data is None else cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+            if img is None or img.shape != (h, w):
+                self.last_error = (f"undecodable MJPG frame ({used} bytes)" if img is None else
+                                   f"MJPG frame of {img.shape[1]}x{img.shape[0]}, configured "
+                                   f"{w}x{h}")
                 return None, None
-            if self.color:
-                return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), img
-            return img, None
+            return img, ((lambda: cv2.imdecode(data, cv2.IMREAD_COLOR)) if self.color else None)
         row = w * (1 if self.pixel_format == "GREY" else 2)
         need = bpl * (h - 1) + row
         if used < need or len(view) < need:
             self.last_error = f"short frame: {used} bytes, need {need}"
             return None, None
-        # (h, row) view of the buffer with the driver's line stride; reads < need bytes
-        rows = np.lib.stride_tricks.as_strided(view, (h, row), (bpl, 1), writeable=False)
+        # (h, row) view of the buffer with the driver's line stride (reads < need bytes)
+        rows = view[:h * row].reshape(h, row) if bpl == row else \
+            np.lib.stride_tricks.as_strided(view, (h, row), (bpl, 1), writeable=False)
         if self.pixel_format == "GREY":
             gray = rows.copy()
-            return gray, (None if not self.color else _gray_to_bgr(gray))
-        yuyv = rows
-        gray = yuyv[:, 0::2].copy()
+            return gray, ((lambda: cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)) if self.color
+                          else None)
         if not self.color:
-            return gray, None
-        import cv2
-
-        bgr = cv2.cvtColor(np.ascontiguousarray(yuyv).reshape(h, w, 2), cv2.COLOR_YUV2BGR_YUYV)
-        return gray, bgr
+            return rows[:, 0::2].copy(), None  # YUYV: Y0 U Y1 V ...
+        raw = rows.copy()
+        return raw[:, 0::2].copy(), (lambda: cv2.cvtColor(raw.reshape(h, w, 2),
+                                                          cv2.COLOR_YUV2BGR_YUYV))
 
     # ---------------------------------------------------------------- close
     def close(self) -> None:
@@ -747,7 +751,3 @@ class V4L2Camera:
         except OSError:
             pass
         self.fd = None
-
-
-def _gray_to_bgr(gray: np.ndarray) -> np.ndarray:
-    return np.repeat(gray[:, :, None], 3, axis=2)

@@ -437,6 +437,13 @@ def test_format_rate_and_controls_negotiated_then_frames_with_stride():
     cam.close()
     assert drv.calls("STREAMOFF") and drv.fds == set() and not drv.bufs
     assert drv.calls("REQBUFS")[-1] == (0,)
+    cam = camera(drv, clock, color=True)  # a BGR copy on request (the frame/ stream)
+    cam.open()
+    ok, img, _, _, make_color = cam.read()
+    color = make_color()
+    assert ok and color.shape == (48, 64, 3) and all(np.array_equal(color[:, :, k], img)
+                                                    for k in range(3))
+    cam.close()
 
 
 def test_no_controls_touched_when_exposure_and_gain_are_left_to_the_driver():
@@ -456,8 +463,11 @@ def test_yuyv_gives_the_y_plane_and_mjpg_is_decoded(fmt):
     cam = camera(drv, clock, fmt=fmt)
     cam.open()
     assert drv.calls("S_FMT") == [(FOURCC[fmt], 64, 48)]
-    ok, img, t_ns, seq, color = cam.read()
+    ok, img, t_ns, seq, make_color = cam.read()
+    second = cam.read()[1]  # the buffer is reused: the colour comes from the frame's own copy
+    color = make_color()
     assert ok and img.shape == (48, 64) and color.shape == (48, 64, 3)
+    assert not np.array_equal(second, img)
     want = pattern(0, 48, 64).astype(int)
     if fmt == "YUYV":
         assert np.array_equal(img, want)  # exactly the Y bytes
@@ -470,6 +480,30 @@ def test_yuyv_gives_the_y_plane_and_mjpg_is_decoded(fmt):
     ok, img, _, _, color = gray_only.read()
     assert ok and color is None and img.shape == (48, 64)
     gray_only.close()
+
+
+def test_live_frames_carry_a_lazy_colour_image_made_only_when_used():
+    from capture_node.pipeline import encode_frame, make_state
+    from capture_node.sources import LazyColorFrame
+    from common.messages import decode
+
+    clock = FakeClock()
+    drv = FakeDriver(clock)
+    src = live(drv, clock, fmt="YUYV")
+    f = frames(src, 1)[0]
+    assert isinstance(f, LazyColorFrame) and callable(f.__dict__["_color"])
+    assert np.array_equal(f.image, pattern(0, 48, 64))
+    st = make_state("c1", 64, 48, threshold=20.0, background=8.0, frames="ycrcb8")
+    m = decode(encode_frame(st, f), "frame")
+    ycrcb = np.frombuffer(m["data"], np.uint8).reshape(48, 64, 3)
+    assert f.color.shape == (48, 64, 3) and not callable(f.__dict__["_color"])  # made once
+    # YUYV is video range (Y 16..235, like OpenCV's own V4L2 path); neutral chroma stays neutral
+    y = np.clip(np.round((f.image.astype(float) - 16) * 255 / 219), 0, 255)
+    assert np.abs(ycrcb[:, :, 0] - y).max() <= 2
+    assert np.abs(ycrcb[:, :, 1:].astype(int) - 128).max() <= 2
+    src.close()
+    g = frames(live(FakeDriver(clock), clock), 1)[0]  # GREY: no colour at all
+    assert type(g).__name__ == "Frame" and g.color is None
 
 
 def test_refused_format_size_rate_and_control_values_are_clear_errors():
@@ -532,6 +566,12 @@ def test_real_syscalls_on_files_that_are_not_cameras(tmp_path):
         open_source(f"v4l2:{f}")
     with pytest.raises(InputError, match="unknown scheme"):
         open_source("v4l3:/dev/video0")
+    from capture_node.sources import V4L2Device, make_v4l2_device
+
+    assert isinstance(make_v4l2_device("v4l2:/dev/video0", 64, 48, 30.0), v4l2.V4L2Camera)
+    assert isinstance(make_v4l2_device("v4l2cv:/dev/video0", 64, 48, 30.0), V4L2Device)
+    with pytest.raises(InputError, match="no device path"):
+        make_v4l2_device("v4l2:", 64, 48, 30.0)
 
 
 def test_buffer_timestamps_converted_to_realtime():
