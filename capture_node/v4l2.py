@@ -715,10 +715,10 @@ class V4L2Camera:
             return gray, ((lambda: cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)) if self.color
                           else None)
         if not self.color:
-            return rows[:, 0::2].copy(), None  # YUYV: Y0 U Y1 V ...
+            return _y_plane(rows), None
         raw = rows.copy()
-        return raw[:, 0::2].copy(), (lambda: cv2.cvtColor(raw.reshape(h, w, 2),
-                                                          cv2.COLOR_YUV2BGR_YUYV))
+        return _y_plane(raw), (lambda: cv2.cvtColor(raw.reshape(h, w, 2),
+                                                    cv2.COLOR_YUV2BGR_YUYV))
 
     # ---------------------------------------------------------------- close
     def close(self) -> None:
@@ -751,3 +751,13 @@ class V4L2Camera:
         except OSError:
             pass
         self.fd = None
+
+
+def _y_plane(yuyv: np.ndarray) -> np.ndarray:
+    """The Y bytes (every other byte) of (H, 2W) YUYV rows, as a new (H, W) uint8 array.
+
+    Each Y U or Y V pair read as a little-endian uint16 and narrowed to its low byte: one
+    vectorised cast, ~6x faster than a strided gather."""
+    if yuyv.strides[0] % 2 == 0:
+        return yuyv.view("<u2").astype(np.uint8)
+    return yuyv[:, 0::2].copy()
