@@ -749,3 +749,13 @@ def test_unplugged_mid_stream_is_lost_at_once_then_retried_until_replugged():
     assert msgs[4]["frame"] == msgs[3]["frame"] + msgs[4]["dropped"] + 1
     src.close()
     assert drv.fds == set()
+
+
+def test_bench_of_the_read_path_runs_on_its_null_driver():
+    from capture_node import v4l2_bench
+
+    rows = v4l2_bench.bench(64, 48, repeats=1)
+    assert [(r["format"], r["color"]) for r in rows] == [
+        (f, c) for f in ("GREY", "YUYV", "MJPG") for c in (False, True)]
+    assert all(r["read_us_min"] > 0 for r in rows)
+    assert all(r["colour_us_min"] > 0 for r in rows if r["color"])
