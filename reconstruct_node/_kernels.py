@@ -284,6 +284,11 @@ def warm_up() -> None:
     refine_nview_nb(P, xy, X, m, np.ones(2), 1)
     _undistort_rays(np.zeros((1, 2)), 1.0, 1.0, 0.0, 0.0, np.full(5, 0.01), np.eye(3), 2)
     two_ray_error_stats(np.zeros(3), np.eye(3), np.ones(3), np.eye(3)[::-1].copy())
+    c3 = np.zeros((2, 3))
+    D = np.ones((2, 1, 3)) / np.sqrt(3.0)
+    check_geometry(c3, P, D, np.ones((1, 3)), m, 0.007)
+    ghost_candidates(c3, D, m, np.ones((1, 3)), 0.0035, 0.01)
+    lone_ray_distances(c3, np.zeros(1, np.int64), D[0], np.ones((1, 3)))
 
 
 @njit(cache=True, error_model="numpy")
@@ -318,3 +323,140 @@ def two_ray_error_stats(o1, d1, o2, d2):
             emax = e
         esum += e
     return emax, esum / n
+
+
+# -- the grouper's per-frame geometry ---------------------------------------------------------
+@njit(cache=True, error_model="numpy")
+def check_geometry(centers, Rt, D, xyz, mask, match_error_m):
+    """Distances (C, P) of every candidate's rays to its point, and which exceed the limit.
+
+    ``centers (C, 3)``, ``Rt (C, 3, 4)``, ``D (C, P, 3)`` unit rays (NaN where unseen),
+    ``xyz (P, 3)``, ``mask (C, P)``.  ``dist`` is the point-ray distance, ``inf`` for a
+    seen ray whose point is behind its camera; ``bad`` = seen and not within
+    ``match_error_m`` (a NaN distance is bad).  Reference: :func:`check_geometry_ref`.
+    """
+    C, P = D.shape[0], D.shape[1]
+    dist = np.empty((C, P))
+    bad = np.zeros((C, P), np.bool_)
+    for p in range(P):
+        x0, x1, x2 = xyz[p, 0], xyz[p, 1], xyz[p, 2]
+        # nan_to_num(xyz) for the depth test, as the reference
+        z0 = x0 if x0 == x0 else 0.0
+        z1 = x1 if x1 == x1 else 0.0
+        z2 = x2 if x2 == x2 else 0.0
+        for c in range(C):
+            v0, v1, v2 = x0 - centers[c, 0], x1 - centers[c, 1], x2 - centers[c, 2]
+            d0, d1, d2 = D[c, p, 0], D[c, p, 1], D[c, p, 2]
+            s = v0 * d0 + v1 * d1 + v2 * d2
+            q0, q1, q2 = v0 - s * d0, v1 - s * d1, v2 - s * d2
+            e = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+            if mask[c, p]:
+                depth = Rt[c, 2, 0] * z0 + Rt[c, 2, 1] * z1 + Rt[c, 2, 2] * z2 + Rt[c, 2, 3]
+                if depth <= 0:
+                    e = np.inf
+                bad[c, p] = not (e <= match_error_m)
+            dist[c, p] = e
+    return dist, bad
+
+
+def check_geometry_ref(centers, Rt, D, xyz, mask, match_error_m):
+    """numpy reference of :func:`check_geometry` (the grouper's former inline code)."""
+    from .triangulate import point_ray_distance
+
+    dist = point_ray_distance(centers[:, None, :], D, xyz[None])  # (C, P)
+    depth = np.einsum("cij,pj->cpi", Rt[:, :, :3], np.nan_to_num(xyz))[..., 2] \
+        + Rt[:, None, 2, 3]
+    dist = np.where(mask & (depth <= 0), np.inf, dist)
+    bad = np.nan_to_num(np.where(mask, dist, 0.0), nan=np.inf) > match_error_m
+    return dist, bad
+
+
+@njit(cache=True, error_model="numpy")
+def ghost_candidates(centers, D, mask, xyz, attach_m, ambiguity_m):
+    """Two-view candidates (P,) bool whose one ray another candidate explains (Fig. B.4).
+
+    For a candidate p seen by exactly two cameras and each of its cameras c: the
+    candidates q with >= 2 views, not seen by c, whose point is within ``attach_m``
+    of p's ray of c; exactly one such q farther than ``ambiguity_m`` from p marks p.
+    Reference: :func:`ghost_candidates_ref`.
+    """
+    C, P = mask.shape[0], mask.shape[1]
+    n = np.zeros(P, np.int64)
+    for p in range(P):
+        for c in range(C):
+            if mask[c, p]:
+                n[p] += 1
+    out = np.zeros(P, np.bool_)
+    for p in range(P):
+        if n[p] != 2:
+            continue
+        for c in range(C):
+            if not mask[c, p]:
+                continue
+            hits = 0
+            h = -1
+            for q in range(P):
+                if q == p or mask[c, q] or n[q] < 2:
+                    continue
+                v0 = xyz[q, 0] - centers[c, 0]
+                v1 = xyz[q, 1] - centers[c, 1]
+                v2 = xyz[q, 2] - centers[c, 2]
+                d0, d1, d2 = D[c, p, 0], D[c, p, 1], D[c, p, 2]
+                s = v0 * d0 + v1 * d1 + v2 * d2
+                q0, q1, q2 = v0 - s * d0, v1 - s * d1, v2 - s * d2
+                e = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+                if e < attach_m:
+                    hits += 1
+                    h = q
+            if hits == 1:
+                w0 = xyz[h, 0] - xyz[p, 0]
+                w1 = xyz[h, 1] - xyz[p, 1]
+                w2 = xyz[h, 2] - xyz[p, 2]
+                if np.sqrt(w0 * w0 + w1 * w1 + w2 * w2) > ambiguity_m:
+                    out[p] = True
+                    break
+    return out
+
+
+def ghost_candidates_ref(centers, D, mask, xyz, attach_m, ambiguity_m):
+    """numpy reference of :func:`ghost_candidates` (the grouper's former inline loop)."""
+    from .triangulate import point_ray_distance
+
+    n = mask.sum(axis=0)
+    out = np.zeros(mask.shape[1], bool)
+    for p in np.flatnonzero(n == 2):
+        for c in np.flatnonzero(mask[:, p]):
+            d = point_ray_distance(centers[c], D[c, p], xyz)  # (P,)
+            others = (~mask[c]) & (n >= 2)
+            others[p] = False
+            hit = np.flatnonzero(others & (np.nan_to_num(d, nan=np.inf) < attach_m))
+            if len(hit) == 1 and np.linalg.norm(xyz[hit[0]] - xyz[p]) > ambiguity_m:
+                out[p] = True
+                break
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def lone_ray_distances(centers, cams, D, X):
+    """Distances (L, Q) of points ``X (Q, 3)`` to the rays ``D (L, 3)`` of cameras ``cams (L,)``,
+    NaN given as ``inf`` (``nan_to_num(point_ray_distance(...), nan=inf)`` of the reference
+    :func:`lone_ray_distances_ref`, up to ``inf`` for ``inf``)."""
+    L, Q = D.shape[0], X.shape[0]
+    out = np.empty((L, Q))
+    for i in range(L):
+        c = cams[i]
+        d0, d1, d2 = D[i, 0], D[i, 1], D[i, 2]
+        for q in range(Q):
+            v0, v1, v2 = X[q, 0] - centers[c, 0], X[q, 1] - centers[c, 1], X[q, 2] - centers[c, 2]
+            s = v0 * d0 + v1 * d1 + v2 * d2
+            q0, q1, q2 = v0 - s * d0, v1 - s * d1, v2 - s * d2
+            e = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+            out[i, q] = e if e == e else np.inf
+    return out
+
+
+def lone_ray_distances_ref(centers, cams, D, X):
+    from .triangulate import point_ray_distance
+
+    d = point_ray_distance(centers[cams][:, None, :], D[:, None, :], X[None, :, :])
+    return np.where(np.isnan(d), np.inf, d)

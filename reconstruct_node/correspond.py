@@ -49,7 +49,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._kernels import refine_nview_nb, triangulate_nview_nb, two_ray_error_stats
+from ._kernels import (check_geometry, ghost_candidates, lone_ray_distances, refine_nview_nb,
+                       triangulate_nview_nb, two_ray_error_stats)
 from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
 
 
@@ -199,6 +200,7 @@ class Grouper:
         self.debug = False  # print rejected jumps
         self._next_tid = 0
         self._failed: dict[tuple, int] = {}  # pair -> frame of a definite failure
+        self._pred = None  # (frame, tids, positions) of predicted(), while history is unchanged
         self.counters = {"pairs_tested": 0, "pairs_linked": 0, "attached": 0, "expelled": 0}
 
     # -- thread bookkeeping --------------------------------------------------
@@ -241,6 +243,7 @@ class Grouper:
             self.thread_of[s] = keep
         self.members[keep] |= self.members.pop(gone)
         hg = self.history.pop(gone, None)
+        self._pred = None
         if hg and (keep not in self.history or self.history[keep][-1][0] < hg[-1][0]):
             self.history[keep] = hg
         pg = self.point_frames.pop(gone, None)
@@ -264,6 +267,7 @@ class Grouper:
         """Drop segments ended before frame t, and thread state that only they held (live)."""
         tab = self.table
         gone = [s for s in tab.t0 if tab.t1(s) < t]
+        self._pred = None
         tab.forget_before(t)
         for s in gone:
             tid = self.thread_of.pop(s, None)
@@ -385,15 +389,25 @@ class Grouper:
                     d[c] = s
             return g
 
+        # every dot of the frame in one array (row off[c] + k): one fancy assignment per build
+        off = np.cumsum([0] + [len(a) for a in xy])
+        xy_all = np.concatenate([np.asarray(a, float).reshape(-1, 2) for a in xy])
+        d_all = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a in dirs])
+        row = {s: int(off[c]) + k for s, (c, k) in where.items()}
+
         def build(cands: list[dict[int, int]]):
             P = len(cands)
             X = np.full((self.C, P, 2), np.nan)
             D = np.full((self.C, P, 3), np.nan)
+            cs, ps, ix = [], [], []
             for p, d in enumerate(cands):
                 for c, s in d.items():
-                    k = where[s][1]
-                    X[c, p] = xy[c][k]
-                    D[c, p] = dirs[c][k]
+                    cs.append(c)
+                    ps.append(p)
+                    ix.append(row[s])
+            if ix:
+                X[cs, ps] = xy_all[ix]
+                D[cs, ps] = d_all[ix]
             return X, D
 
         def check(tids: list[int], g: dict, refine: bool):
@@ -403,11 +417,8 @@ class Grouper:
                 X, D = build(cands)
                 mask = np.isfinite(X[..., 0])
                 xyz = self._triangulate(X, mask, refine)
-                dist = point_ray_distance(self.centers[:, None, :], D, xyz[None])  # (C, P)
-                depth = np.einsum("cij,pj->cpi", self.Rt[:, :, :3], np.nan_to_num(xyz))[..., 2] \
-                    + self.Rt[:, None, 2, 3]
-                dist = np.where(mask & (depth <= 0), np.inf, dist)
-                bad = np.nan_to_num(np.where(mask, dist, 0.0), nan=np.inf) > r.match_error_m
+                # ray-point distances (inf behind the camera) and the members too far
+                dist, bad = check_geometry(self.centers, self.Rt, D, xyz, mask, r.match_error_m)
                 badrow = bad.any(axis=0)
                 jump = np.zeros(len(tids), bool)
                 if r.jump_m > 0 and pred:
@@ -553,6 +564,7 @@ class Grouper:
                 del h[0]
         for tid in [u for u, h in self.history.items() if h[-1][0] < t - 2]:
             del self.history[tid]
+        self._pred = None
         return FrameResult(t, np.asarray(est, dtype=np.int64), xyz.reshape(-1, 3),
                            np.asarray(res, float), np.asarray(support, np.int64), merged,
                            n_dots, n_lone)
@@ -560,35 +572,29 @@ class Grouper:
     def _ghost_rays(self, est, g, X, D, xyz, where) -> bool:
         r = self.rules
         mask = np.isfinite(X[..., 0])  # (C, P)
-        n = mask.sum(axis=0)
+        # a two-view candidate p one of whose rays passes within attach_m of exactly one other
+        # candidate (not relying on p's camera, farther than ambiguity_m from p; a duplicate
+        # of the same marker from other cameras is merged later instead): kernel in _kernels
         freed = False
-        for p in np.flatnonzero(n == 2):
-            for c in np.flatnonzero(mask[:, p]):
-                d = point_ray_distance(self.centers[c], D[c, p], xyz)  # (P,)
-                others = (~mask[c]) & (n >= 2)
-                others[p] = False
-                # the other candidate must not rely on this candidate's other camera
-                hit = np.flatnonzero(others & (np.nan_to_num(d, nan=np.inf) < r.attach_m))
-                # (a duplicate of the same marker from other cameras is merged later instead)
-                if len(hit) == 1 and np.linalg.norm(xyz[hit[0]] - xyz[p]) > r.ambiguity_m:
-                    tid = est[p]
-                    for s in list(g[tid].values()):
-                        self._detach(s)
-                    self.counters["ghosts_freed"] = self.counters.get("ghosts_freed", 0) + 1
-                    freed = True
-                    break
+        for p in np.flatnonzero(ghost_candidates(self.centers, D, mask, xyz, r.attach_m,
+                                                 r.ambiguity_m)):
+            tid = est[p]
+            for s in list(g[tid].values()):
+                self._detach(s)
+            self.counters["ghosts_freed"] = self.counters.get("ghosts_freed", 0) + 1
+            freed = True
         return freed
 
     def _attach(self, t, lone, where, dirs, g, est, xyz, merged):
         r = self.rules
-        cams = np.array([where[s][0] for s in lone])
+        cams = np.array([where[s][0] for s in lone], dtype=np.int64)
         D = np.stack([dirs[where[s][0]][where[s][1]] for s in lone])  # (L, 3)
-        d = point_ray_distance(self.centers[cams][:, None, :], D[:, None, :], xyz[None, :, :])
+        d = lone_ray_distances(self.centers, cams, D, np.ascontiguousarray(xyz, dtype=float))
         # a candidate already holding a segment of that camera cannot take another
+        held = np.zeros((self.C, len(est)), bool)
         for p, tid in enumerate(est):
-            for c in g[tid]:
-                d[cams == c, p] = np.inf
-        d = np.nan_to_num(d, nan=np.inf)
+            held[list(g[tid]), p] = True
+        d[held[cams]] = np.inf
         if d.shape[1] >= 2:
             part = np.partition(d, 1, axis=1)
             d1, d2 = part[:, 0], part[:, 1]
@@ -640,7 +646,16 @@ class Grouper:
         return linked
 
     def predicted(self, t: int) -> tuple[list[int], np.ndarray]:
-        """Threads seen as points recently and their extrapolated positions at frame t."""
+        """Threads seen as points recently and their extrapolated positions at frame t.
+
+        Cached per frame until :attr:`history` changes (a merge, the end of a step)."""
+        if self._pred is not None and self._pred[0] == t:
+            return self._pred[1], self._pred[2]
+        tids, P = self._predicted(t)
+        self._pred = (t, tids, P)
+        return tids, P
+
+    def _predicted(self, t: int) -> tuple[list[int], np.ndarray]:
         tids, P = [], []
         for tid, h in self.history.items():
             if h[-1][0] >= t or t - h[-1][0] > 2:
@@ -668,10 +683,9 @@ class Grouper:
             return False
         tids = [tids[i] for i in keep]
         P = P[keep]
-        cams = np.array([where[s][0] for s in lone])
+        cams = np.array([where[s][0] for s in lone], dtype=np.int64)
         D = np.stack([dirs[where[s][0]][where[s][1]] for s in lone])
-        d = point_ray_distance(self.centers[cams][:, None, :], D[:, None, :], P[None, :, :])
-        d = np.nan_to_num(d, nan=np.inf)  # (L, Q)
+        d = lone_ray_distances(self.centers, cams, D, np.ascontiguousarray(P, dtype=float))
         # a lone dot already in a predicted thread counts for it at distance 0 in its camera
         own = {s: self.thread_of[s] for s in lone}
         col = {u: q for q, u in enumerate(tids)}

@@ -83,3 +83,68 @@ def test_two_ray_error_stats_matches_reference():
     emax, emean = two_ray_error_stats(o1, d1, o2, d2)
     assert emax == pytest.approx(e.max(), abs=1e-12) and emean == pytest.approx(e.mean(), abs=1e-12)
     assert two_ray_error_stats(o1, d1[:0], o2, d2[:0]) == (np.inf, np.inf)
+
+
+def _frame(seed=4, P=30, C=4):
+    """Candidates of one frame: rays of 2-4 cameras through points, some ghosts and NaNs."""
+    cams = _cams(dist=(0, 0, 0, 0, 0))
+    rng = np.random.default_rng(seed)
+    Rt = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in cams])
+    centers = np.stack([c.center_m for c in cams])
+    X = rng.uniform([-1, -1, 0.1], [1, 1, 1.9], (P, 3))
+    D = X[None] - centers[:, None] + rng.normal(0, 0.004, (C, P, 3))
+    D /= np.linalg.norm(D, axis=2, keepdims=True)
+    mask = rng.random((C, P)) > 0.4
+    mask[:, 0] = [True, True, False, False]  # a two-view candidate...
+    mask[:, 1] = [False, False, True, True]
+    D[0, 0] = X[1] - centers[0]  # ...whose camera-0 ray passes through candidate 1
+    D[0, 0] /= np.linalg.norm(D[0, 0])
+    D[~mask] = np.nan
+    xyz = X + rng.normal(0, 0.003, X.shape)
+    xyz[5] = np.nan  # a failed triangulation
+    xyz[6] = centers[2] - 0.5 * (X[6] - centers[2])  # behind camera 2
+    return centers, Rt, np.ascontiguousarray(D), mask, xyz
+
+
+def test_check_geometry_matches_reference():
+    from reconstruct_node._kernels import check_geometry, check_geometry_ref
+
+    for seed in range(5):
+        centers, Rt, D, mask, xyz = _frame(seed)
+        for thr in (0.002, 0.007):
+            dist, bad = check_geometry(centers, Rt, D, xyz, mask, thr)
+            dist_r, bad_r = check_geometry_ref(centers, Rt, D, xyz, mask, thr)
+            np.testing.assert_array_equal(bad, bad_r)
+            np.testing.assert_allclose(dist, dist_r, rtol=1e-12, atol=1e-15)
+            assert bad.any() and not bad.all()
+    d0, b0 = check_geometry(centers, Rt, D[:, :0], xyz[:0], mask[:, :0], 0.007)
+    assert d0.shape == (4, 0) and b0.shape == (4, 0)
+
+
+def test_ghost_candidates_matches_reference():
+    from reconstruct_node._kernels import ghost_candidates, ghost_candidates_ref
+
+    hits = 0
+    for seed in range(8):
+        centers, Rt, D, mask, xyz = _frame(seed)
+        for attach, amb in ((0.0035, 0.01), (0.05, 0.01), (0.2, 0.05)):
+            got = ghost_candidates(centers, D, mask, xyz, attach, amb)
+            ref = ghost_candidates_ref(centers, D, mask, xyz, attach, amb)
+            np.testing.assert_array_equal(got, ref)
+            hits += int(got.sum())
+    assert hits > 0  # the planted ghost (and others at loose thresholds) are found
+
+
+def test_lone_ray_distances_matches_reference():
+    from reconstruct_node._kernels import lone_ray_distances, lone_ray_distances_ref
+
+    centers, Rt, D, mask, xyz = _frame(2)
+    rng = np.random.default_rng(0)
+    cams = rng.integers(0, 4, 12)
+    rays = rng.normal(size=(12, 3))
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    rays[3] = np.nan
+    got = lone_ray_distances(centers, cams, rays, xyz)
+    ref = lone_ray_distances_ref(centers, cams, rays, xyz)
+    assert np.isinf(got[3]).all() and np.isinf(got[:, 5]).all()
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
