@@ -434,7 +434,9 @@ def test_format_rate_and_controls_negotiated_then_frames_with_stride():
         assert ok and seq == k and color is None
         assert img.shape == (48, 64) and img.dtype == np.uint8
         assert np.array_equal(img, pattern(k, 48, 64))  # the padding bytes are not in it
+    maps = list(cam.maps)
     cam.close()
+    assert len(maps) == 4 and all(m.closed for m in maps)  # unmapped (no view left behind)
     assert drv.calls("STREAMOFF") and drv.fds == set() and not drv.bufs
     assert drv.calls("REQBUFS")[-1] == (0,)
     cam = camera(drv, clock, color=True)  # a BGR copy on request (the frame/ stream)
