@@ -64,6 +64,7 @@ class FrameAssembler:
         self.counters = {"late": 0, "duplicate": 0, "off_grid": 0, "incomplete": 0,
                          "unknown_camera": 0}
         self.arrival_ns: dict[int, int] = {}  # released frame -> arrival of its newest message
+        self.newest: dict[str, int] = {}  # camera -> newest studio index it delivered
         self.offset_frames = np.zeros(len(self.cam_ids))  # running mean, timestamp mode
         self._n_off = np.zeros(len(self.cam_ids))
 
@@ -98,17 +99,22 @@ class FrameAssembler:
             return
         slot["msgs"][cam] = msg
         slot["last"] = now_ns  # arrival of the newest message (latency breakdown)
+        if k > self.newest.get(cam, k - 1):
+            self.newest[cam] = k
 
     def ready(self, now_ns: int) -> list[tuple[int, dict]]:
-        """Frames to process now, in order: complete ones, and those waited for long enough."""
+        """Frames to process now, in order: complete ones, those whose every missing camera has
+        already delivered a later frame (a camera's messages arrive in order, so the missing
+        one was dropped at the source: waiting longer cannot complete it), and those waited
+        for ``wait_ms`` (a silent camera)."""
         out = []
         while self.pending:
             k = min(self.pending)
             slot = self.pending[k]
             complete = len(slot["msgs"]) == len(self.cam_ids)
-            newer_complete = any(len(s["msgs"]) == len(self.cam_ids)
-                                 for kk, s in self.pending.items() if kk > k)
-            if complete or now_ns - slot["first"] >= self.wait_ns or newer_complete:
+            passed = not complete and all(
+                c in slot["msgs"] or self.newest.get(c, -1 << 62) > k for c in self.cam_ids)
+            if complete or passed or now_ns - slot["first"] >= self.wait_ns:
                 if not complete:
                     self.counters["incomplete"] += 1
                 del self.pending[k]

@@ -79,6 +79,25 @@ def test_assembler_trigger_and_bounded_wait():
         FrameAssembler(["a"], 60.0, "genlock")
 
 
+def test_assembler_releases_a_frame_once_its_missing_camera_has_moved_on():
+    """A camera that dropped frame 1 at the source and delivers frame 2: frame 1 is released at
+    once (its messages arrive in order, waiting cannot complete it), not after wait_ms."""
+    a = FrameAssembler(["a", "b", "c"], 60.0, "auto", wait_ms=30)
+    for cam in "abc":
+        a.add(_msg(cam, 0, 0, trigger=0), 0)
+    assert [k for k, _ in a.ready(0)] == [0]
+    a.add(_msg("a", 1, 0, trigger=0), 1_000_000)
+    a.add(_msg("c", 1, 0, trigger=0), 1_000_000)
+    assert a.ready(2_000_000) == []  # b may still come
+    a.add(_msg("b", 2, 0, trigger=0), 3_000_000)  # b dropped frame 1
+    ((k, msgs),) = a.ready(3_000_000)
+    assert k == 1 and set(msgs) == {"a", "c"} and a.counters["incomplete"] == 1
+    assert a.ready(3_000_000) == []  # frame 2 waits for a and c
+    a.add(_msg("a", 2, 0, trigger=0), 4_000_000)
+    a.add(_msg("c", 2, 0, trigger=0), 4_000_000)
+    assert [k for k, _ in a.ready(4_000_000)] == [2] and a.counters["late"] == 0
+
+
 def test_assembler_timestamps_with_offsets():
     a = FrameAssembler(["a", "b"], 60.0, "timestamp", tolerance_ms=4)
     p = 1e9 / 60
