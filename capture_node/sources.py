@@ -467,6 +467,7 @@ class LiveSource(FrameSource):
         self.seq_drops = 0
         self.time_drops = 0
         self.seq_restarts = 0
+        self._device_error = ""
         self.reopens = 0
         self.lost_events = 0
         self._attempt = 0
@@ -487,6 +488,9 @@ class LiveSource(FrameSource):
             return
         self._open = True
         self._last_frame_clock = self.clock()
+        warnings = getattr(self.device, "warnings", None)
+        if warnings:  # e.g. a driver that cannot set the frame rate: shown in the status
+            self.last_error = f"{self.spec}: " + "; ".join(warnings)
         self.last_seq = None  # a reopened device restarts its sequence numbers
         if first:
             self.state = "ok"
@@ -528,6 +532,10 @@ class LiveSource(FrameSource):
             return None
         ok, img, t_ns = r[0], r[1], r[2]
         if not ok:
+            why = getattr(self.device, "last_error", "")
+            if why and why != self._device_error:  # a corrupt buffer, skipped
+                self._device_error = why
+                self.last_error = f"{self.spec}: {why}"
             if self.clock() - self._last_frame_clock > self.stall_s:
                 self._lose("no frame for %.1f s (stalled or unplugged)" % self.stall_s)
             else:

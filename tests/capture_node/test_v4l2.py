@@ -538,6 +538,10 @@ def test_refused_format_size_rate_and_control_values_are_clear_errors():
     assert any("cannot set the frame rate" in w for w in cam.warnings)
     assert cam.read()[0]
     cam.close()
+    src = LiveSource("v4l2:" + drv.path, camera(drv, clock), 100.0, clock=clock,
+                     now_ns=clock.real_ns, sleep=clock.sleep)
+    assert "cannot set the frame rate" in src.last_error  # shown in the node's status
+    src.close()
 
 
 def test_missing_device_and_permission_denied():
@@ -652,6 +656,7 @@ def test_corrupt_and_short_buffers_are_requeued_and_counted_by_the_sequence_gap(
     assert [f.dropped for f in got] == [0, 0, 1, 1, 0]
     assert [f.index for f in got] == [0, 1, 3, 5, 6]
     assert src.device.bad_buffers == 2 and "short frame" in src.device.last_error
+    assert "short frame" in src.last_error  # shown in the node's status
     assert all(b["queued"] for b in drv.bufs)  # the bad buffers went back to the driver too
     src.close()
 
