@@ -766,3 +766,32 @@ def test_bench_of_the_read_path_runs_on_its_null_driver():
         (f, c) for f in ("GREY", "YUYV", "MJPG") for c in (False, True)]
     assert all(r["read_us_min"] > 0 for r in rows)
     assert all(r["colour_us_min"] > 0 for r in rows if r["color"])
+
+
+def test_linux_syscalls_write_back_into_ctypes_structs_poll_and_mmap(tmp_path):
+    import os
+    import termios
+
+    sysc = v4l2.LinuxSys()
+    r, w = os.pipe()
+    try:
+        assert sysc.poll(r, 0.01) == 0  # nothing to read: timeout
+        os.write(w, b"12345")
+        n = ctypes.c_int(-1)
+        sysc.ioctl(r, termios.FIONREAD, n)  # the kernel writes into the ctypes object
+        assert n.value == 5
+        assert sysc.poll(r, 0.01) & v4l2.POLLIN
+    finally:
+        os.close(r)
+        os.close(w)
+    f = tmp_path / "buf"
+    f.write_bytes(bytes(mmap.PAGESIZE) + b"\x07" * mmap.PAGESIZE)
+    fd = sysc.open(str(f))
+    try:
+        m = sysc.mmap(fd, mmap.PAGESIZE, mmap.PAGESIZE)  # a buffer at its QUERYBUF offset
+        assert m[:4] == b"\x07" * 4 and len(m) == mmap.PAGESIZE
+        m.close()
+        with pytest.raises(OSError):  # a regular file has no V4L2 ioctls
+            sysc.ioctl(fd, v4l2.VIDIOC_QUERYCAP, v4l2.v4l2_capability())
+    finally:
+        sysc.close(fd)
