@@ -656,24 +656,39 @@ class Grouper:
         return tids, P
 
     def _predicted(self, t: int) -> tuple[list[int], np.ndarray]:
-        tids, P = [], []
+        """Constant-acceleration extrapolation (velocity only with 2 consecutive points, the
+        last point with 1), all threads at once (same arithmetic as one by one)."""
+        tids, x2, x1, x0, k, c1, c2 = [], [], [], [], [], [], []
         for tid, h in self.history.items():
-            if h[-1][0] >= t or t - h[-1][0] > 2:
+            t2 = h[-1][0]
+            if t2 >= t or t - t2 > 2:
                 continue
-            (t2, x2) = h[-1]
-            if len(h) >= 2 and h[-2][0] == t2 - 1:
-                v = x2 - h[-2][1]
-                if len(h) >= 3 and h[-3][0] == t2 - 2:
-                    a = x2 - 2 * h[-2][1] + h[-3][1]
-                else:
-                    a = 0.0
-                k = t - t2
-                p = x2 + k * v + 0.5 * k * (k + 1) * a
-            else:
-                p = x2
             tids.append(tid)
-            P.append(p)
-        return tids, np.array(P).reshape(-1, 3)
+            p2 = h[-1][1]
+            x2.append(p2)
+            kk = t - t2
+            k.append(kk)
+            if len(h) >= 2 and h[-2][0] == t2 - 1:
+                x1.append(h[-2][1])
+                c1.append(kk)
+                if len(h) >= 3 and h[-3][0] == t2 - 2:
+                    x0.append(h[-3][1])
+                    c2.append(0.5 * kk * (kk + 1))
+                else:
+                    x0.append(h[-2][1])
+                    c2.append(0.0)
+            else:
+                x1.append(p2)
+                x0.append(p2)
+                c1.append(0)
+                c2.append(0.0)
+        if not tids:
+            return tids, np.zeros((0, 3))
+        X2, X1, X0 = np.array(x2), np.array(x1), np.array(x0)
+        v = X2 - X1
+        a = X2 - 2 * X1 + X0
+        P = X2 + np.array(c1, float)[:, None] * v + np.array(c2)[:, None] * a
+        return tids, P.reshape(-1, 3)
 
     def _predict_attach(self, t, lone, where, dirs, g, est: set, merged) -> bool:
         r = self.rules
