@@ -185,6 +185,7 @@ V4L2_BUF_TYPE_VIDEO_CAPTURE = 1
 V4L2_MEMORY_MMAP = 1
 V4L2_FIELD_ANY, V4L2_FIELD_NONE = 0, 1
 V4L2_CAP_VIDEO_CAPTURE = 0x00000001
+V4L2_CAP_VIDEO_CAPTURE_MPLANE = 0x00001000
 V4L2_CAP_STREAMING = 0x04000000
 V4L2_CAP_DEVICE_CAPS = 0x80000000
 V4L2_CAP_TIMEPERFRAME = 0x1000
@@ -466,6 +467,9 @@ class V4L2Camera:
             raise self._err(f"VIDIOC_QUERYCAP failed ({os.strerror(e.errno)})") from None
         self.driver, self.card = _cstr(cap.driver), _cstr(cap.card)
         caps = cap.device_caps if cap.capabilities & V4L2_CAP_DEVICE_CAPS else cap.capabilities
+        if not caps & V4L2_CAP_VIDEO_CAPTURE and caps & V4L2_CAP_VIDEO_CAPTURE_MPLANE:
+            raise self._err(f"{self.card or self.driver} has only the multi-planar capture API, "
+                            "which this backend does not speak; use v4l2cv:" + self.path)
         if not caps & V4L2_CAP_VIDEO_CAPTURE:
             raise self._err(f"{self.card or self.driver} is not a video capture device "
                             "(a metadata or output node? try the other /dev/video of the camera)")

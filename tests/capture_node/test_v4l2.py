@@ -529,6 +529,8 @@ def test_refused_format_size_rate_and_control_values_are_clear_errors():
         camera(drv, clock).open()
     with pytest.raises(DeviceError, match="not a video capture device"):
         camera(FakeDriver(clock, caps=0x04000000), clock).open()
+    with pytest.raises(DeviceError, match="multi-planar .* use v4l2cv:/dev/video0"):
+        camera(FakeDriver(clock, caps=0x04001000), clock).open()
     with pytest.raises(InputError, match="pixel_format"):
         camera(FakeDriver(clock), clock, fmt="RGB3")
     # a driver that cannot set the rate: a warning, frames still come
@@ -795,3 +797,36 @@ def test_linux_syscalls_write_back_into_ctypes_structs_poll_and_mmap(tmp_path):
             sysc.ioctl(fd, v4l2.VIDIOC_QUERYCAP, v4l2.v4l2_capability())
     finally:
         sysc.close(fd)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_frame_accounting_over_a_long_run_with_random_losses(seed):
+    """Random driver losses, corrupt and short buffers and a reader that falls behind: every frame
+    the source misses is counted exactly once, and the counter jumps by as much."""
+    rng = np.random.default_rng(seed)
+    clock = FakeClock()
+    drv = FakeDriver(clock)
+    n = 1500
+    drv.skip = {int(k): int(rng.integers(1, 6)) for k in rng.choice(np.arange(5, 3 * n), 40,
+                                                                     replace=False)}
+    drv.corrupt = {int(k) for k in rng.choice(np.arange(5, 3 * n), 15, replace=False)}
+    drv.short = {int(k) for k in rng.choice(np.arange(5, 3 * n), 15, replace=False)} - drv.corrupt
+    src = live(drv, clock, stall_s=1.0)
+    got = []
+    for _ in range(50 * n):
+        if rng.random() < 0.01:
+            clock.t += rng.uniform(0.0, 0.05)  # the reader is busy: frames pass unread
+        f = src.read()
+        if f is not None:
+            got.append(f)
+            if len(got) >= n:
+                break
+    assert len(got) == n and src.lost_events == 0
+    delivered = [a for n_, a in drv.log if n_ == "DQBUF"]
+    seqs = [s[0] for s in delivered if s[0] not in drv.corrupt and s[0] not in drv.short]
+    assert len(seqs) == n
+    # the frame counter is the driver's sequence number; dropped = the gap before each frame
+    assert [f.index for f in got] == seqs
+    assert [f.dropped for f in got] == [0] + [b - a - 1 for a, b in zip(seqs, seqs[1:])]
+    assert sum(f.dropped for f in got) == seqs[-1] + 1 - n > 50
+    assert src.seq_drops == sum(f.dropped for f in got) and src.time_drops == 0
