@@ -468,6 +468,7 @@ class LiveSource(FrameSource):
         self.time_drops = 0
         self.seq_restarts = 0
         self._device_error = ""
+        self._last_driver_time = False
         self.reopens = 0
         self.lost_events = 0
         self._attempt = 0
@@ -547,9 +548,10 @@ class LiveSource(FrameSource):
             self.state = "ok"
             self._attempt = 0
             log.info("%s: camera back", self.spec)
+        driver_time = t_ns is not None
         if t_ns is None:
             t_ns = self.now_ns()
-        dropped = self._count_dropped(int(t_ns), seq)
+        dropped = self._count_dropped(int(t_ns), seq, driver_time)
         self.index += 1 + dropped
         self.last_t_ns = t_ns
         self.dropped_total += dropped
@@ -563,20 +565,23 @@ class LiveSource(FrameSource):
             return Frame(self.index, int(t_ns), np.zeros((0, 0), np.uint8), dropped)
         return Frame(self.index, int(t_ns), np.ascontiguousarray(gray), dropped, color)
 
-    def _count_dropped(self, t_ns: int, seq: int | None) -> int:
+    def _count_dropped(self, t_ns: int, seq: int | None, driver_time: bool = True) -> int:
         """Frames missed before this one: from the driver's sequence number when it has one
         and it continues the previous frame's, else from the timestamps."""
         by_time = None
         if self.last_t_ns is not None:
             by_time = max(0, int(round((t_ns - self.last_t_ns) / self.period_ns)) - 1)
         last_seq, self.last_seq = self.last_seq, seq
+        # the times can vouch for a sequence jump only when both are the driver's (arrival
+        # times bunch up when queued buffers are read late)
+        both_driver, self._last_driver_time = self._last_driver_time and driver_time, driver_time
         if seq is not None and last_seq is not None:
             step = (int(seq) - last_seq) & 0xFFFFFFFF  # __u32 counter: wraps
             if 0 < step < 1 << 31:
                 by_seq = step - 1
                 # a counter cannot run faster than time: a jump far beyond what the timestamps
                 # allow is a driver glitch, not lost frames
-                if by_time is None or by_seq <= 2 * by_time + 10:
+                if by_time is None or not both_driver or by_seq <= 2 * by_time + 10:
                     self.seq_drops += by_seq
                     return by_seq
                 log.warning("%s: sequence jumped by %d but only %.0f frame periods passed; "

@@ -687,6 +687,19 @@ def test_a_sequence_jump_the_clock_cannot_explain_is_counted_from_timestamps():
     src.close()
 
 
+def test_a_big_sequence_gap_with_arrival_times_is_trusted():
+    # no driver timestamps: queued buffers read late arrive back to back, so arrival times
+    # cannot vouch against a long sequence gap
+    clock = FakeClock()
+    drv = FakeDriver(clock, ts_flag=TS_COPY)
+    src = live(drv, clock)
+    frames(src, 2)
+    drv.seq += 40
+    got = frames(src, 1)
+    assert got[0].dropped == 40 and src.seq_drops == 40
+    src.close()
+
+
 def _dots(src, n, step_state):
     from capture_node.pipeline import step
     from common.messages import decode
