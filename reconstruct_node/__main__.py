@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -149,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--publish", help="override [reconstruct] publish")
     ap.add_argument("--max-seconds", type=float, default=0.0,
                     help="stop after this many seconds (0: run until SIGINT/SIGTERM)")
+    ap.add_argument("--nice", type=int, default=0,
+                    help="scheduling niceness of the node (negative: ahead of batch work on a "
+                    "shared machine; needs the privilege, e.g. systemd Nice=); 0 leaves it")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s reconstruct-node %(levelname)s %(message)s")
@@ -171,6 +175,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reconstruct-node: error: {e}", file=sys.stderr)
         return 2
     sec = cfg.reconstruct
+    if args.nice:
+        # before the sockets: ZeroMQ's I/O thread inherits it
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, args.nice)
+        except OSError as e:
+            log.warning("cannot set niceness %d: %s", args.nice, e)
     stop = install_signal_handlers()
     pub = Publisher(args.publish or sec.publish, bind=sec.bind or None)
     sub = Subscriber([c.publish for c in cfg.cameras if c.id in node.asm.index],

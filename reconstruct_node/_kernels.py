@@ -186,7 +186,7 @@ def triangulate_nview_nb(P, xy, mask):
     Two solves per point, the second with the origin at the first estimate,
     as :func:`reconstruct_node.triangulate.triangulate_nview` (origin independence).
     """
-    C, N = xy.shape[0], xy.shape[1]
+    N = xy.shape[1]
     out = np.full((N, 3), np.nan)
     A = np.zeros((4, 4))
     zero = np.zeros(3)

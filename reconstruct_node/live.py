@@ -146,7 +146,9 @@ def _anatomy_job(xyz: np.ndarray, start_pose: str) -> tuple[np.ndarray, float]:
 
 def _worker_init() -> None:
     try:
-        os.nice(5)  # the worker must not take the CPU from the frame loop
+        # the worker must not take the CPU from the frame loop: niceness 5 (or 5 above the
+        # node's when that is positive)
+        os.nice(max(0, -os.nice(0)) + 5)
     except OSError:
         pass
 

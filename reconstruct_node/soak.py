@@ -101,9 +101,9 @@ def _studio(tmp: Path, cams, ports, node_port, rate, source_specs) -> Path:
     return tmp / "studio.toml"
 
 
-def _start_node(studio: Path, seconds: float, tmp: Path) -> subprocess.Popen:
+def _start_node(studio: Path, seconds: float, tmp: Path, nice: int = 0) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "reconstruct_node", "--config", str(studio),
-                             "--max-seconds", str(seconds)],
+                             "--max-seconds", str(seconds), "--nice", str(nice)],
                             stdout=open(tmp / "reconstruct-node.log", "w"),
                             stderr=subprocess.STDOUT, env=_env())
 
@@ -145,7 +145,8 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
         # cameras with scene time 0 far enough ahead for them to load their kernels
         studio0 = _studio(tmp, cams, ports, node_port, args.rate, [s.replace("EPOCH", "0")
                                                                   for s in specs])
-        procs["reconstruct"] = _start_node(studio0, args.seconds + args.startup + 60, tmp)
+        procs["reconstruct"] = _start_node(studio0, args.seconds + args.startup + 60, tmp,
+                                           args.node_nice)
         log = _Log(time.time_ns())
         log_holder.append(log)
         _wait_status(sub, log, "reconstruct", procs["reconstruct"], 300)
@@ -188,10 +189,14 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
                 p.kill()
                 p.wait(5)
         sub.close()
-    sent = max((len(v) for v in log.dots.values()), default=0)
+    # studio frames at least one camera delivered (the cameras' frame counters count scene
+    # frames from the shared epoch): what the node could publish; the rest were dropped by
+    # every capture node (machine too slow to render/detect), not by reconstruct-node
+    any_cam = len(set().union(*log.dots.values())) if log.dots else 0
     caps = {n: {k: s.get(k) for k in ("latency_p50_ms", "latency_p99_ms", "dropped", "frames")}
             for n, s in log.status.items() if n.startswith("capture")}
-    return {"source": "capture", "frames_sent": sent,
+    return {"source": "capture", "frames_sent": any_cam, "frames_all_cameras":
+            len(set.intersection(*log.dots.values())) if log.dots else 0,
             "frames_sent_per_camera": {k: len(v) for k, v in sorted(log.dots.items())},
             "capture_nodes": caps}
 
@@ -214,7 +219,7 @@ def run_replay(args, tmp: Path, log_holder: list) -> dict:
     studio = _studio(tmp, cams, ports, node_port, args.rate, ["sim:x"] * len(cams))
     pubs = [Publisher(f"tcp://127.0.0.1:{p}") for p in ports]
     sub = Subscriber([f"tcp://127.0.0.1:{node_port}"], ["markers/", "status/"])
-    proc = _start_node(studio, args.seconds + 60, tmp)
+    proc = _start_node(studio, args.seconds + 60, tmp, args.node_nice)
     sent = 0
     try:
         log = _Log(time.time_ns())
@@ -277,9 +282,10 @@ def summary(args, log: _Log, extra: dict) -> dict:
     keys = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late", "incomplete",
             "capture_to_arrival_p50_ms", "capture_to_arrival_p99_ms", "in_node_p50_ms",
             "in_node_p99_ms")
-    out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate, **extra,
+    out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate,
+           "node_nice": args.node_nice, **extra,
            "markers_received": len(log.lat),
-           "frames_not_published": extra["frames_sent"] - len(log.lat),
+           "frames_not_published": extra["frames_sent"] - len(log.lat),  # lost by the node
            "latency_p50_ms": float(np.median(a)), "latency_p99_ms": float(np.percentile(a, 99)),
            "latency_max_ms": float(np.max(a)), "per_minute_p99_ms": per_min,
            "status": {k: st.get(k) for k in keys} if st else None,
@@ -299,6 +305,8 @@ def main(argv=None) -> int:
     ap.add_argument("--startup", type=float, default=15.0,
                     help="capture: seconds the capture nodes get before scene time 0")
     ap.add_argument("--rate", type=float, default=60.0)
+    ap.add_argument("--node-nice", type=int, default=0,
+                    help="reconstruct-node --nice (e.g. -10: ahead of other work on the machine)")
     ap.add_argument("--json")
     ap.add_argument("--png")
     args = ap.parse_args(argv)
