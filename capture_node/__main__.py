@@ -9,12 +9,19 @@ source is exhausted; ``dropped``, ``rejected`` = bad frames, ``errors``; extra k
 config.  SIGINT/SIGTERM stop it cleanly.
 
 The per-frame work is :func:`capture_node.pipeline.step`; this module is the poll loop around it.
+The loop keeps the time from a frame's capture (its ``t_ns``) to the end of its ``zmq`` send
+short: housekeeping (status, garbage collection) runs after the send, the collector does not
+scan the start-up objects (``gc.freeze``), sleeps to a paced frame's due time have a 1 us timer
+slack, and the node asks for a short scheduler slice (``--sched-slice-us``) or, with the
+privilege, SCHED_FIFO (``--realtime``).  ``--latency-log`` keeps every frame's capture->publish
+time (the soak, :mod:`capture_node.soak`, reads it).
 """
 from __future__ import annotations
 
 import argparse
 import gc
 import logging
+import os
 import sys
 import time
 from array import array
@@ -34,6 +41,9 @@ GC_FULL_EVERY = 100
 #: timer slack of the node (ns): sleeps to a frame's due time end within ~this much of it
 #: (Linux's default is 50 us)
 TIMER_SLACK_NS = 1000
+#: the scheduler slice the node asks for (Linux >= 6.12 EEVDF custom slice, no privilege
+#: needed): a short slice lets a node that wakes for its frame preempt a CPU-bound task sooner
+SCHED_SLICE_US = 100
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop", action="store_true", help="with --pace: start again at the end")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after S seconds (0: never)")
     p.add_argument("--no-trigger", action="store_true", help="ignore the [trigger] section")
+    p.add_argument("--sched-slice-us", type=float, default=SCHED_SLICE_US,
+                   help="scheduler time slice to ask for, us (Linux >= 6.12; 0: the kernel's "
+                   f"default; default {SCHED_SLICE_US})")
+    p.add_argument("--realtime", type=int, default=0, metavar="PRIO",
+                   help="run the node's threads SCHED_FIFO at priority PRIO (1-99; needs "
+                   "CAP_SYS_NICE or an RLIMIT_RTPRIO; 0: off, the default)")
     p.add_argument("--latency-log", metavar="NPY",
                    help="write every published frame's (t_ns, capture->publish ns) here at exit "
                    "(int64 (N, 2) .npy; the soak reads it)")
@@ -199,6 +215,8 @@ def run(args) -> int:
     from .cli import load_mask
     from .pipeline import make_state, step
 
+    if args.realtime and not 1 <= args.realtime <= 99:
+        raise InputError(f"--realtime {args.realtime}: expected a priority 1-99 (0 = off)")
     s = Settings(args)
     mask = load_mask(s.mask, s.width, s.height) if s.mask else None
     src = open_node_source(s, args)
@@ -230,6 +248,10 @@ def run(args) -> int:
     lat_ns = array("q")  # capture->publish of every published frame
     t_log = array("q") if args.latency_log else None
     _set_timer_slack(TIMER_SLACK_NS)
+    if args.realtime:
+        _set_realtime(args.realtime)
+    elif args.sched_slice_us > 0:
+        _set_sched_slice(int(args.sched_slice_us * 1000))
     # everything allocated so far lives as long as the node: out of the collector's sight, so
     # that a full collection scans only what the loop allocates (~1 ms, not ~50 ms)
     gc.collect()
@@ -312,6 +334,49 @@ def _set_timer_slack(ns: int) -> None:
             log.debug("prctl(PR_SET_TIMERSLACK) failed: errno %d", ctypes.get_errno())
     except (OSError, AttributeError) as e:
         log.debug("no timer slack setting: %s", e)
+
+
+def _set_sched_slice(ns: int) -> None:
+    """Linux >= 6.12: ask for an EEVDF slice of ``ns`` for every thread of the node (policy and
+    nice unchanged; ignored by older kernels, which do not read ``sched_runtime`` of a
+    SCHED_OTHER task)."""
+    if not sys.platform.startswith("linux") or os.uname().machine not in _SCHED_SETATTR:
+        return
+    import ctypes
+    import struct
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except (OSError, ValueError) as e:
+        log.debug("no scheduler slice setting: %s", e)
+        return
+    # struct sched_attr (SCHED_ATTR_SIZE_VER1): size, policy, flags, nice, priority, runtime,
+    # deadline, period, util_min, util_max
+    attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQII", 56, 0, 0, nice, 0, ns, 0, 0,
+                                                   0, 0))
+    for tid in tids:
+        if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+            continue  # a real-time policy set from outside is kept
+        if libc.syscall(_SCHED_SETATTR[os.uname().machine], tid, attr, 0) != 0:
+            log.debug("sched_setattr(%d) failed: errno %d", tid, ctypes.get_errno())
+
+
+_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
+
+
+def _set_realtime(prio: int) -> None:
+    """SCHED_FIFO at ``prio`` for every thread of the node (the kernel's RT throttling still
+    leaves 5 % of each CPU to the rest); without the privilege: a warning, the node goes on."""
+    if not hasattr(os, "sched_setscheduler"):
+        log.warning("--realtime: not supported on this platform")
+        return
+    try:
+        for tid in (int(t) for t in os.listdir("/proc/self/task")):
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, ValueError) as e:
+        log.warning("--realtime %d: %s (the node runs at normal priority)", prio, e)
 
 
 def _status(hb, pub, state, trig, force=False) -> None:

@@ -42,6 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--markers", type=int, default=18)
     ap.add_argument("--json", help="write the summary here (and a PNG beside it)")
+    ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
+                    help="extra capture-node argument (repeat; e.g. --node-arg=--sched-slice-us=0)")
     a = ap.parse_args(argv)
     if a.nodes < 1 or a.fps <= 0 or a.seconds <= 0:
         ap.error("--nodes, --fps and --seconds must be positive")
@@ -53,6 +55,11 @@ def main(argv=None) -> int:
 
     from . import spots
 
+    # compile (or load) the detector kernels here first: the nodes then load them from
+    # numba's cache instead of compiling four times at once
+    from .detect import Detector
+
+    Detector(a.width, a.height, threshold=20).detect(np.zeros((a.height, a.width), np.uint8))
     tmp = Path(tempfile.mkdtemp(prefix="lumocap-soak-"))
     rng = np.random.default_rng(0)
     for i in range(16):
@@ -67,7 +74,7 @@ def main(argv=None) -> int:
         cmd = [sys.executable, "-m", "capture_node", "--camera", f"soak{k}", "--source",
                f"images:{tmp}/*.png", "--width", str(a.width), "--height", str(a.height),
                "--fps", str(a.fps), "--pace", "--loop", "--publish", ep, "--threshold", "20",
-               "--seconds", str(a.seconds + 3), "--latency-log", str(logs[-1])]
+               "--seconds", str(a.seconds + 3), "--latency-log", str(logs[-1]), *a.node_arg]
         procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                       text=True, env=env))
     sub = Subscriber(eps, ["dots/"])
@@ -152,7 +159,7 @@ def main(argv=None) -> int:
             minute_p99[cam] = node["minute_p99_ms"]
         rows.append(row)
     summary = {"nodes": a.nodes, "fps": a.fps, "width": a.width, "height": a.height,
-               "markers": a.markers, "seconds": elapsed, "rows": rows,
+               "markers": a.markers, "node_args": a.node_arg, "seconds": elapsed, "rows": rows,
                "minute_publish_p99_ms": minute_p99,
                "load_average_samples": loads, "load_average_end": os.getloadavg()}
     print(_table(summary))

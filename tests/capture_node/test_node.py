@@ -1,5 +1,6 @@
 """Capture pipeline step, live-camera loss/recovery, the node process, lumocap detect."""
 import importlib.util
+import os
 import signal
 import subprocess
 import sys
@@ -439,3 +440,25 @@ def test_paced_source_keeps_four_buffers_and_stamps_due_times(tmp_path):
     assert nxt.index == late.index + 1 and nxt.dropped == 0
     assert time.time_ns() >= nxt.t_ns  # never delivered before it is due
     assert nxt.image is src.frames[nxt.index % 3].image  # pre-loaded, no copy per frame
+
+
+def test_sched_slice_keeps_nice_and_policy():
+    """The node's scheduler hint must not undo a `nice` it was started with."""
+    code = ("import os; n = os.nice(3); import capture_node.__main__ as m; "
+            "m._set_sched_slice(200_000); "
+            "sl = [l.split(':')[1].strip() for l in open('/proc/self/sched') if 'se.slice' in l]; "
+            "print(os.getpriority(os.PRIO_PROCESS, 0) - n, os.sched_getscheduler(0), *sl)")
+    if not sys.platform.startswith("linux"):
+        pytest.skip("Linux only")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.split()
+    assert out[0] == "0" and int(out[1]) == 0  # the nice it had, still SCHED_OTHER
+    if len(out) > 2 and tuple(map(int, os.uname().release.split(".")[:2])) >= (6, 12):
+        assert out[2] == "200000"  # the EEVDF slice asked for
+
+
+def test_node_bad_realtime_priority_exits_2(tmp_path):
+    cp = subprocess.run([sys.executable, "-m", "capture_node", "--camera", "c1", "--source",
+                         f"images:{tmp_path}/*.png", "--realtime", "200"],
+                        capture_output=True, text=True, timeout=60)
+    assert cp.returncode == 2 and "--realtime 200: expected a priority 1-99" in cp.stderr
