@@ -185,7 +185,10 @@ def _node_latency(path: Path):
         return None
     lat = t_lat[:, 1] * 1e-6
     minute = (t_lat[:, 0] - t_lat[0, 0]) // 60_000_000_000
-    per_min = [float(np.percentile(lat[minute == k], 99)) for k in np.unique(minute)]
+    # every minute of the node's run; a last one shorter than 30 s (the node runs 3 s past
+    # the soak) is left out
+    per_min = [float(np.percentile(lat[minute == k], 99)) for k in np.unique(minute)
+               if k == 0 or t_lat[minute == k, 0][-1] - t_lat[minute == k, 0][0] >= 30e9]
     return {"summary": {"publish_frames": int(len(lat)),
                         "publish_latency_p50_ms": float(np.percentile(lat, 50)),
                         "publish_latency_p99_ms": float(np.percentile(lat, 99)),
@@ -201,7 +204,8 @@ def _table(summary: dict) -> str:
     head = (f"{summary['nodes']} nodes, {summary['width']}x{summary['height']} @ "
             f"{summary['fps']:.0f} Hz, {summary['seconds']:.0f} s; load average "
             f"{min(summary['load_average_samples']):.2f}-"
-            f"{max(summary['load_average_samples']):.2f} (1-min, sampled every 10 s)")
+            f"{max(summary['load_average_samples']):.2f} (1-min, sampled every 10 s)"
+            + (f"; node args {' '.join(summary['node_args'])}" if summary["node_args"] else ""))
     cols = ("camera", "msgs", "Hz", "gaps", "dropped", "pub p50", "pub p99", "pub max",
             ">1ms %", "recv p50", "recv p99", "recv max")
     lines = [head, "capture->publish (pub, node) and capture->receive (recv, this process), ms",
