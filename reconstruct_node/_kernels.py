@@ -289,6 +289,8 @@ def warm_up() -> None:
     check_geometry(c3, P, D, np.ones((1, 3)), m, 0.007)
     ghost_candidates(c3, D, m, np.ones((1, 3)), 0.0035, 0.01)
     lone_ray_distances(c3, np.zeros(1, np.int64), D[0], np.ones((1, 3)))
+    match_dots_nb(np.zeros((1, 2)), np.ones(1, np.bool_), np.zeros((2, 2)), 1.5, 6.0, 2.0, 6.0,
+                  True)
 
 
 @njit(cache=True, error_model="numpy")
@@ -460,3 +462,46 @@ def lone_ray_distances_ref(centers, cams, D, X):
 
     d = point_ray_distance(centers[cams][:, None, :], D[:, None, :], X[None, :, :])
     return np.where(np.isnan(d), np.inf, d)
+
+
+@njit(cache=True, error_model="numpy")
+def match_dots_nb(pred_px, has_vel, uv_px, near_px, near_pos_px, second_px, second_pos_px,
+                  slow):
+    """Kernel of :func:`reconstruct_node.segments.match_dots` (the reference) for finite dots:
+    which dot continues each segment (nearest / second-nearest rules, unique claims), -1 none."""
+    S, N = pred_px.shape[0], uv_px.shape[0]
+    out = np.full(S, -1, np.int64)
+    if S == 0 or N == 0:
+        return out
+    j = np.empty(S, np.int64)
+    ok = np.zeros(S, np.bool_)
+    for s in range(S):
+        d1 = np.inf
+        d2 = np.inf
+        jj = 0
+        for n in range(N):
+            dx = pred_px[s, 0] - uv_px[n, 0]
+            dy = pred_px[s, 1] - uv_px[n, 1]
+            d = np.sqrt(dx * dx + dy * dy)
+            if d < d1:
+                d2 = d1
+                d1 = d
+                jj = n
+            elif d < d2:
+                d2 = d
+        j[s] = jj
+        if has_vel[s]:
+            good = d1 < near_px and d2 > second_px
+        else:
+            good = d1 < near_pos_px and d2 > second_pos_px
+            if slow and d1 < near_px and d2 > 2 * second_px:
+                good = True
+        ok[s] = good
+    claims = np.zeros(N, np.int64)
+    for s in range(S):
+        if ok[s]:
+            claims[j[s]] += 1
+    for s in range(S):
+        if ok[s] and claims[j[s]] == 1:
+            out[s] = j[s]
+    return out

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._kernels import match_dots_nb
+
 
 @dataclass(frozen=True)
 class SegmentRules:
@@ -73,6 +75,24 @@ def match_dots(pred_px: np.ndarray, has_vel: np.ndarray, uv_px: np.ndarray,
     -------
     (S,) int ndarray
     """
+    S, N = len(pred_px), len(uv_px)
+    out = np.full(S, -1, dtype=np.int64)
+    if S == 0 or N == 0:
+        return out
+    if np.isfinite(uv_px).all() and np.isfinite(pred_px).all():
+        # the same rules in one numba kernel (numpy's per-call overhead on these small arrays
+        # was most of the live tracking cost); this numpy code stays the reference
+        return match_dots_nb(np.ascontiguousarray(pred_px, dtype=np.float64),
+                             np.ascontiguousarray(has_vel, dtype=np.bool_),
+                             np.ascontiguousarray(uv_px, dtype=np.float64), rules.near_px,
+                             rules.near_pos_px, rules.second_px, rules.second_pos_px,
+                             bool(rules.slow))
+    return match_dots_ref(pred_px, has_vel, uv_px, rules)
+
+
+def match_dots_ref(pred_px: np.ndarray, has_vel: np.ndarray, uv_px: np.ndarray,
+                   rules: SegmentRules) -> np.ndarray:
+    """numpy reference of :func:`match_dots` (and its path for non-finite input)."""
     S, N = len(pred_px), len(uv_px)
     out = np.full(S, -1, dtype=np.int64)
     if S == 0 or N == 0:

@@ -148,3 +148,27 @@ def test_lone_ray_distances_matches_reference():
     ref = lone_ray_distances_ref(centers, cams, rays, xyz)
     assert np.isinf(got[3]).all() and np.isinf(got[:, 5]).all()
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+
+
+def test_match_dots_kernel_matches_reference():
+    from reconstruct_node.segments import SegmentRules, match_dots, match_dots_ref
+
+    rng = np.random.default_rng(3)
+    n_cont = 0
+    for trial in range(300):
+        S, N = rng.integers(0, 25, 2)
+        uv = rng.uniform(0, 60, (N, 2)).round(int(rng.integers(0, 3)))  # rounding: ties
+        pick = rng.integers(0, max(N, 1), S)
+        pred = (uv[pick] if N else rng.uniform(0, 60, (S, 2))) + rng.normal(0, 1.5, (S, 2))
+        has_vel = rng.random(S) > 0.5
+        for rules in (SegmentRules(), SegmentRules(slow=False)):
+            got = match_dots(pred, has_vel, uv, rules)
+            ref = match_dots_ref(pred, has_vel, uv, rules)
+            np.testing.assert_array_equal(got, ref)
+            n_cont += int((got >= 0).sum())
+    assert n_cont > 100
+    uv = np.array([[1.0, 1.0], [np.nan, 2.0]])  # non-finite input: the numpy path
+    np.testing.assert_array_equal(match_dots(np.array([[1.0, 1.2]]), np.array([True]), uv,
+                                             SegmentRules()),
+                                  match_dots_ref(np.array([[1.0, 1.2]]), np.array([True]), uv,
+                                                 SegmentRules()))
