@@ -64,6 +64,7 @@ class _Log:
     def __init__(self, t0_ns: int):
         self.t0_ns = t0_ns
         self.lat: list[float] = []
+        self.labelled: list[int] = []  # labelled markers per published frame
         self.recv_s: list[float] = []
         self.dots: dict[str, set] = {}
         self.status: dict[str, dict] = {}
@@ -79,6 +80,7 @@ class _Log:
             m = decode(payload, "markers")
             self.lat.append(m["latency_ns"] / 1e6)
             self.recv_s.append((time.time_ns() - self.t0_ns) * 1e-9)
+            self.labelled.append(int(np.isfinite(np.asarray(m["xyz_m"])[:, 0]).sum()))
         elif tp.startswith("dots/"):
             m = decode(payload, "dots")
             self.dots.setdefault(m["cam"], set()).add(int(m["frame"]))
@@ -288,6 +290,9 @@ def summary(args, log: _Log, extra: dict) -> dict:
            "frames_not_published": extra["frames_sent"] - len(log.lat),  # lost by the node
            "latency_p50_ms": float(np.median(a)), "latency_p99_ms": float(np.percentile(a, 99)),
            "latency_max_ms": float(np.max(a)), "per_minute_p99_ms": per_min,
+           # a node publishing empty frames fast would be no use: how much it labelled
+           "labelled_markers_per_frame": float(np.mean(log.labelled[len(log.labelled) // 10:]))
+           if log.labelled else None,
            "status": {k: st.get(k) for k in keys} if st else None,
            "load_avg_1min": {"mean": float(np.mean(log.load)) if log.load else None,
                              "max": float(np.max(log.load)) if log.load else None,
