@@ -72,10 +72,16 @@ def _bg_at(bg, y, x):
 
 
 @njit(cache=True)
-def _half_width(img, yc, xc, dy, dx, half16, max_r, H, W):
-    """Distance (in steps) from the centre to the half-maximum crossing along (dy, dx)."""
-    prev = float(_blur_at(img, yc, xc, H, W))
-    for k in range(1, max_r + 1):
+def _half_width(img, yc, xc, dy, dx, half16, max_r, c16, n16, H, W):
+    """Distance (in steps) from the centre to the half-maximum crossing along (dy, dx).
+
+    ``c16`` and ``n16`` are the blurred values (16 B) of the centre and of its neighbour along
+    (dy, dx) (known from the local-maximum test; the centre is not on the border).
+    """
+    if n16 < half16:
+        return (c16 - half16) / (c16 - n16)
+    prev = n16
+    for k in range(2, max_r + 1):
         y = yc + k * dy
         x = xc + k * dx
         if y < 0 or y >= H or x < 0 or x >= W:
@@ -88,7 +94,9 @@ def _half_width(img, yc, xc, dy, dx, half16, max_r, H, W):
 
 
 @njit(cache=True)
-def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, H, W):
+def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
+    """Shape test of the blob whose maximum is (yc, xc); ``blk[j, i]`` the blurred values
+    (16 B) of its 3x3 block."""
     half16 = bg16 + 0.5 * peak16
     max_r = int(math.ceil(max_width)) + 1
     wmin = 1e30
@@ -102,8 +110,11 @@ def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, H, W):
             dy, dx, step = 1, 1, math.sqrt(2.0)
         else:
             dy, dx, step = 1, -1, math.sqrt(2.0)
-        w = step * (_half_width(img, yc, xc, dy, dx, half16, max_r, H, W)
-                    + _half_width(img, yc, xc, -dy, -dx, half16, max_r, H, W))
+        c16 = blk[1, 1]
+        w = step * (_half_width(img, yc, xc, dy, dx, half16, max_r, c16, blk[1 + dy, 1 + dx],
+                                H, W)
+                    + _half_width(img, yc, xc, -dy, -dx, half16, max_r, c16,
+                                  blk[1 - dy, 1 - dx], H, W))
         if w < wmin:
             wmin = w
         if w > wmax:
@@ -461,10 +472,11 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
 
 
 @njit(cache=True)
-def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, a, scr, H, W):
+def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, blk, f, a, scr, H, W):
+    """Subpixel position of the maximum (yc, xc); ``blk`` its 3x3 block of 16 B."""
     for j in range(3):
         for i in range(3):
-            f[j, i] = _blur_at(img, yc + j - 1, xc + i - 1, H, W) / 16.0 - bgc
+            f[j, i] = blk[j, i] / 16.0 - bgc
     if estimator == EST_PARABOLOID:
         dx, dy = _paraboloid(f)
     else:
@@ -483,7 +495,7 @@ def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, f, a, scr, H, W):
     u = xc + dx
     v = yc + dy
     if estimator == EST_PRECISE:
-        peak = _blur_at(img, yc, xc, H, W) / 16.0 - bgc
+        peak = blk[1, 1] / 16.0 - bgc
         u, v = _precise_fit(img, bg, yc, xc, u, v, peak, read_var, gain, H, W)
     elif estimator == EST_GAUSS:
         u, v = _marginal_fit(img, bg, yc, xc, u, v, read_var, gain, a, scr, H, W)
@@ -699,21 +711,26 @@ def _scan_row_words(words, y, KW, hotw, nhot, runs, slot):
 
 @njit(cache=True)
 def _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width, max_elong,
-            read_var, gain, f, a3, scr, H, W):
-    """Shape test and subpixel refinement of the pending maxima (rows y, x, v16, n, my, mx)."""
+            read_var, gain, blk, f, a3, scr, H, W):
+    """Shape test and subpixel refinement of the pending maxima (rows y, x, v16, n, my, mx and
+    the 3x3 block of 16 B, row by row, from the local-maximum test)."""
     K = out.shape[0]
     for i in range(npend):
         y = int(pend[i, 0])
         x = int(pend[i, 1])
         v16 = pend[i, 2]
         n = int(pend[i, 3])
+        for j in range(3):
+            for q in range(3):
+                blk[j, q] = pend[i, 6 + 3 * j + q]
         bgc = _bg_at(bg, y, x)
         peak = v16 / 16.0 - bgc
-        if not _shape_ok(img, y, x, bgc * 16.0, peak * 16.0, max_width, max_elong, H, W):
+        if not _shape_ok(img, y, x, bgc * 16.0, peak * 16.0, max_width, max_elong, blk, H, W):
             n_rej += 1
             continue
         if n <= PLATEAU_REFINE_MAX:
-            u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, f, a3, scr, H, W)
+            u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, blk, f, a3, scr, H,
+                           W)
         else:
             u, v = pend[i, 5], pend[i, 4]
         if n_found < K:
@@ -768,7 +785,9 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     stack = np.empty((MAX_PLATEAU, 2), np.int32)
     f = np.empty((3, 3))
     a3 = np.empty((3, 3))
-    pend = np.empty((max(K, 64), 6))
+    pend = np.empty((max(K, 64), 15))
+    nbv = np.empty(6, np.int64)
+    blk = np.empty((3, 3))
     npend = 0
     scr = np.empty((8, 2 * MARGINAL_RADIUS + 2))
     n_found = 0
@@ -873,6 +892,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                     if b > v16:
                         greater = True
                         break
+                    nbv[k2] = b
                     if b == v16:
                         tie = True
                 if greater:
@@ -900,7 +920,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                 if npend == pend.shape[0]:
                     n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej,
                                              estimator, max_width, max_elong, read_var, gain,
-                                             f, a3, scr, H, W)
+                                             blk, f, a3, scr, H, W)
                     npend = 0
                 pend[npend, 0] = y
                 pend[npend, 1] = x
@@ -908,9 +928,20 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                 pend[npend, 3] = n
                 pend[npend, 4] = my
                 pend[npend, 5] = mx
+                # the 3x3 block of 16 B, row by row (the shape test and the estimators start
+                # from it)
+                pend[npend, 6] = nbv[2]
+                pend[npend, 7] = nbv[0]
+                pend[npend, 8] = nbv[3]
+                pend[npend, 9] = brow[1, x - 1]
+                pend[npend, 10] = v16
+                pend[npend, 11] = brow[1, x + 1]
+                pend[npend, 12] = nbv[4]
+                pend[npend, 13] = nbv[1]
+                pend[npend, 14] = nbv[5]
                 npend += 1
     n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width,
-                             max_elong, read_var, gain, f, a3, scr, H, W)
+                             max_elong, read_var, gain, blk, f, a3, scr, H, W)
     return n_found, n_rej, vid
 
 

@@ -50,6 +50,8 @@ BLUR_NOISE_GAIN = 6.0 / 16.0
 BACKGROUND_EVERY = 30
 BACKGROUND_STRIDE = 8
 _STORE_FACTOR = 4
+_U8 = np.dtype(np.uint8)
+_U16 = np.dtype(np.uint16)
 
 
 def _check_frame(frame, width, height):
@@ -200,15 +202,45 @@ class Detector:
         self._params = np.zeros(10, np.float64)
         self._params[2:8] = (ESTIMATORS[estimator], self.max_width_px, self.max_elongation,
                              self.read_var, self.gain, self.max_dots)
+        # visit stamps: at most 2 W H per call; cleared before they could overflow int32
+        self._vid_limit = 2**31 - 2 * self.width * self.height
+        self._shape = (self.height, self.width)
+        self._word_path = self.width % 8 == 0
         self._frames = 0
         self.overflow = 0
         self.last_rejected = 0
         self.last_found = 0
         self._nowords = np.zeros((1, 1), np.uint64)
+        self._entry = {}
+        if not (self._auto_bg or self._auto_thr):
+            self._set_levels()
 
     def set_mask(self, mask) -> None:
         """Replace the region-of-interest mask (None = whole frame)."""
         self._mask, self._use_mask = _prepare_mask(mask, self.width, self.height)
+        self._entry = {}
+
+    def _set_levels(self):
+        p = self._params
+        p[0] = self.threshold_level
+        p[1] = math.floor(self.background_level + self.threshold_level)
+        p[9] = self.background_level
+
+    def _run(self, *args):
+        """``detect_select(*args)``; numba's typed entry point of the frame's type is kept, so
+        that the argument types are resolved once per frame type, not on every call."""
+        frame = args[0]
+        key = (frame.dtype.num, frame.flags.writeable, frame.flags.aligned)
+        fn = self._entry.get(key)
+        if fn is not None:
+            return fn(*args)
+        k = self._k.detect_select
+        res = k(*args)  # compiles (or loads from the cache) this specialisation
+        if hasattr(k, "overloads"):  # not with NUMBA_DISABLE_JIT
+            from numba import typeof
+
+            self._entry[key] = k.overloads[tuple(typeof(a) for a in args)].entry_point
+        return res
 
     def _update_background(self, frame):
         bg, sigma = estimate_background(frame)
@@ -230,24 +262,28 @@ class Detector:
         dots : (N, 3) float32 ndarray
             ``[u, v, peak]`` rows, raster order of the dot pixel.
         """
-        frame = _check_frame(frame, self.width, self.height)
-        if (self._auto_bg or self._auto_thr) and self._frames % BACKGROUND_EVERY == 0:
+        if not (frame.__class__ is np.ndarray and frame.shape == self._shape
+                and frame.flags.c_contiguous):
+            frame = _check_frame(frame, self.width, self.height)
+        if frame.dtype is not _U8 and frame.dtype is not _U16:
+            frame = _check_frame(frame, self.width, self.height)  # raises, or a native dtype
+        dt = frame.dtype.num
+        if self._frames % BACKGROUND_EVERY == 0 and (self._auto_bg or self._auto_thr):
             self._update_background(frame)
+            self._set_levels()
         self._frames += 1
         p = self._params
-        if p[8] >= 2**31 - 2 * self.width * self.height:
+        if p[8] >= self._vid_limit:
             self._visit[:] = 0
             p[8] = 0
-        p[0] = self.threshold_level
-        p[1] = math.floor(self.background_level + self.threshold_level)
-        p[9] = self.background_level
-        if frame.dtype == np.uint8 and self.width % 8 == 0:
-            words, use_words = frame.view(np.uint64), True
+        if dt == _U8.num and self._word_path:
+            dots, over, rej, n, vid = self._run(
+                frame, frame.view(np.uint64), True, self._bg, self._mask, self._use_mask, p,
+                self._visit, self._out)
         else:
-            words, use_words = self._nowords, False
-        dots, over, rej, n, vid = self._k.detect_select(
-            frame, words, use_words, self._bg, self._mask, self._use_mask, p, self._visit,
-            self._out)
+            dots, over, rej, n, vid = self._run(
+                frame, self._nowords, False, self._bg, self._mask, self._use_mask, p,
+                self._visit, self._out)
         p[8] = vid
         self.overflow = over
         self.last_rejected = rej
