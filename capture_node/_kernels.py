@@ -192,6 +192,40 @@ def _int_gauss(x, u, s):
 
 
 @njit(cache=True)
+def _solve_small(a, b, x):
+    """x = a^-1 b by Gaussian elimination with partial pivoting (a and b are overwritten), as
+    LAPACK's gesv does; False when a is singular.  (``np.linalg.solve`` would cost seconds of
+    numba compilation for one 4x4 system.)"""
+    n = b.shape[0]
+    for c in range(n):
+        piv = c
+        for r in range(c + 1, n):
+            if abs(a[r, c]) > abs(a[piv, c]):
+                piv = r
+        if not abs(a[piv, c]) > 0.0:
+            return False
+        if piv != c:
+            for q in range(n):
+                t = a[c, q]
+                a[c, q] = a[piv, q]
+                a[piv, q] = t
+            t = b[c]
+            b[c] = b[piv]
+            b[piv] = t
+        for r in range(c + 1, n):
+            m = a[r, c] / a[c, c]
+            for q in range(c, n):
+                a[r, q] -= m * a[c, q]
+            b[r] -= m * b[c]
+    for c in range(n - 1, -1, -1):
+        t = b[c]
+        for q in range(c + 1, n):
+            t -= a[c, q] * x[q]
+        x[c] = t / a[c, c]
+    return True
+
+
+@njit(cache=True)
 def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, H, W):
     """Gauss-Newton fit of bg + A * Ix(u; s) * Iy(v; s) to the raw block around (yc, xc).
 
@@ -219,6 +253,7 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, H, W):
     JTJ = np.empty((4, 4))
     JTr = np.empty(4)
     J = np.empty(4)
+    delta = np.empty(4)
     for it in range(PRECISE_ITERS):
         for i in range(nx):
             gx[i], gxu[i], gxs[i] = _int_gauss(float(x0 + i), u, s)
@@ -246,7 +281,8 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, H, W):
         # small Levenberg damping for robustness
         for p in range(4):
             JTJ[p, p] *= 1.0 + 1e-6
-        delta = np.linalg.solve(JTJ, JTr)
+        if not _solve_small(JTJ, JTr, delta):
+            return u0, v0
         u += delta[0]
         v += delta[1]
         A += delta[2]

@@ -184,3 +184,30 @@ def test_strip_word_path_matches_reference(thr):
     assert got.shape == ref.shape and (thr > 100 or len(ref) >= 25)
     np.testing.assert_allclose(got, ref, atol=2e-4)
     assert d.last_rejected == rej
+
+
+def test_frame_types_alternate_on_one_detector():
+    """The typed entry point kept per frame type: uint8 / uint16, writeable / read-only frames
+    (replayed frames are read-only) and non-contiguous views on one detector all match the
+    reference; a byte-swapped frame is refused."""
+    rng = np.random.default_rng(8)
+    H, W = 60, 80
+    d = Detector(W, H, threshold=20.0, background=8.0)
+    frames = []
+    for dtype in (np.uint8, np.uint16, np.uint8):
+        img = _random_frame(rng, (H, W), 8, dtype, plateaus=False)
+        frames.append(img)
+        if dtype == np.uint8:  # (a read-only uint16 frame would be one more numba compilation)
+            ro = img.copy()
+            ro.flags.writeable = False
+            frames.append(ro)
+        wide = np.zeros((H, 2 * W), dtype)
+        wide[:, ::2] = img
+        frames.append(wide[:, ::2])  # not contiguous
+    for img in frames:
+        got = d.detect(img)
+        ref = detect_reference(np.ascontiguousarray(img), 20.0, 8.0)
+        assert got.shape == ref.shape and len(ref) >= 6
+        np.testing.assert_allclose(got, ref, atol=2e-4)
+    with pytest.raises(ValueError, match="dtype"):
+        d.detect(frames[0].astype(">u2"))
