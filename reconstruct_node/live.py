@@ -146,9 +146,9 @@ def _anatomy_job(xyz: np.ndarray, start_pose: str) -> tuple[np.ndarray, float]:
 
 def _worker_init() -> None:
     try:
-        # the worker must not take the CPU from the frame loop: niceness 5 (or 5 above the
-        # node's when that is positive)
-        os.nice(max(0, -os.nice(0)) + 5)
+        # the worker must not take the CPU from the frame loop, nor starve behind the capture
+        # nodes (its answer must come while the threads it labels live): niceness 2
+        os.nice(max(0, -os.nice(0)) + 2)
     except OSError:
         pass
 
@@ -218,15 +218,25 @@ class LiveReconstructor:
                                   "error": str(e)[:200]})
             if lab0 is not None and cost < rules.init_max_cost:
                 alive = self.grouper.members
+                now = {}
                 for p in np.flatnonzero(lab0 >= 0):
                     u = int(tids0[p])
                     while u in self._merged_since:
                         u = self._merged_since[u]
                     if u in alive:
-                        st.label_of[u] = int(lab0[p])
-                st.initialized = True
-                st.events.append({"frame": int(t0), "event": "initial", "cost": float(cost),
-                                  "applied_frame": int(t)})
+                        now[u] = int(lab0[p])
+                if len(set(now.values())) == int((lab0 >= 0).sum()):
+                    st.label_of.update(now)
+                    st.initialized = True
+                    st.events.append({"frame": int(t0), "event": "initial", "cost": float(cost),
+                                      "applied_frame": int(t)})
+                else:
+                    # some labelled threads ended (or merged) before the answer came: the
+                    # labeller would start with missing labels and no statistics; try again
+                    # on the next frame that qualifies (the search itself did not fail)
+                    st.events.append({"frame": int(t0), "event": "initial_stale",
+                                      "alive": len(now), "applied_frame": int(t)})
+                    self._last_submit = None
             self._merged_since.clear()
         if st.initialized:
             return self.labeller.step(t, tids, xyz)

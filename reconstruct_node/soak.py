@@ -69,6 +69,14 @@ class _Log:
         self.dots: dict[str, set] = {}
         self.status: dict[str, dict] = {}
         self.load: list[float] = []
+        self.base: dict = {}  # node counters at the start of the measured window
+
+    def start_window(self) -> None:
+        """Forget what came before now (start-up); the node's counters so far become the base."""
+        self.t0_ns = time.time_ns()
+        self.lat, self.recv_s, self.labelled = [], [], []
+        self.dots = {c: set() for c in self.dots}
+        self.base = dict(self.status.get("reconstruct", {}))
 
     def take(self, got) -> None:
         from common.messages import decode
@@ -123,9 +131,10 @@ def _wait_status(sub, log: _Log, node: str, proc, timeout_s: float) -> None:
 def _progress(log: _Log, t_s: float, total_s: float, sent: int) -> None:
     a = np.array(log.lat[-600:]) if log.lat else np.array([np.nan])
     st = log.status.get("reconstruct", {})
+    w = {k: (st.get(k) or 0) - (log.base.get(k) or 0) for k in ("skipped", "lost", "incomplete")}
     print(f"soak {t_s:.0f}/{total_s:.0f} s: {len(log.lat)}/{sent} markers, last-10s p50 "
           f"{np.median(a):.2f} ms p99 {np.percentile(a, 99):.2f} ms; skipped "
-          f"{st.get('skipped')} lost {st.get('lost')} incomplete {st.get('incomplete')}; "
+          f"{w['skipped']} lost {w['lost']} incomplete {w['incomplete']}; "
           f"load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
 
 
@@ -160,15 +169,27 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
                 [sys.executable, "-m", "capture_node", "--config", str(studio), "--camera", c.id],
                 stdout=open(tmp / f"capture-{c.id}.log", "w"), stderr=subprocess.STDOUT,
                 env=_env())
-        log.t0_ns = epoch_ns
-        t_stop = epoch_ns + int(args.seconds * 1e9)
+        # the measured window starts when every camera publishes (a capture node may take
+        # long to start: a cold numba compile after its code changed); counters before it
+        # (start-up) are subtracted
+        t_end = time.monotonic() + max(300.0, 3 * args.startup)
+        while len(log.dots) < len(cams) and time.monotonic() < t_end:
+            log.take(sub.recv(100))
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                raise SystemExit(f"exited early: {dead} (logs in {tmp})")
+        if len(log.dots) < len(cams):
+            raise SystemExit(f"only cameras {sorted(log.dots)} published (logs in {tmp})")
+        log.start_window()
+        t0_ns = log.t0_ns
+        t_stop = t0_ns + int(args.seconds * 1e9)
         next_report = 10.0
         while time.time_ns() < t_stop:
             log.take(sub.recv(100))
-            t_s = (time.time_ns() - epoch_ns) * 1e-9
+            t_s = (time.time_ns() - t0_ns) * 1e-9
             if t_s >= next_report:
                 log.load.append(os.getloadavg()[0])
-                sent = max((len(v) for v in log.dots.values()), default=0)
+                sent = len(set().union(*log.dots.values())) if log.dots else 0
                 _progress(log, t_s, args.seconds, sent)
                 next_report += 10.0
             dead = [n for n, p in procs.items() if p.poll() is not None]
@@ -230,7 +251,7 @@ def run_replay(args, tmp: Path, log_holder: list) -> dict:
         time.sleep(0.3)
         period = 1.0 / args.rate
         t0 = time.monotonic()
-        log.t0_ns = time.time_ns()
+        log.start_window()
         n = int(args.seconds * args.rate)
         next_report = 10.0
         for k in range(n):
@@ -281,6 +302,8 @@ def summary(args, log: _Log, extra: dict) -> dict:
         if sel.any():
             per_min.append(round(float(np.percentile(a[sel], 99)), 2))
     st = log.status.get("reconstruct")
+    counters = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late",
+                "incomplete")
     keys = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late", "incomplete",
             "capture_to_arrival_p50_ms", "capture_to_arrival_p99_ms", "in_node_p50_ms",
             "in_node_p99_ms")
@@ -293,7 +316,10 @@ def summary(args, log: _Log, extra: dict) -> dict:
            # a node publishing empty frames fast would be no use: how much it labelled
            "labelled_markers_per_frame": float(np.mean(log.labelled[len(log.labelled) // 10:]))
            if log.labelled else None,
-           "status": {k: st.get(k) for k in keys} if st else None,
+           # counters of the measured window (start-up subtracted); the latency breakdown
+           # (p50/p99 of the node's last 1000 frames) as reported last
+           "status": {k: (st.get(k) - log.base.get(k, 0) if k in counters and st.get(k)
+                          is not None else st.get(k)) for k in keys} if st else None,
            "load_avg_1min": {"mean": float(np.mean(log.load)) if log.load else None,
                              "max": float(np.max(log.load)) if log.load else None,
                              "end": os.getloadavg()[0]}}

@@ -171,6 +171,31 @@ def test_async_initial_labelling_matches_inline():
         worker.close()
 
 
+def test_async_initial_labelling_of_ended_threads_is_retried():
+    """An answer for threads that ended meanwhile is not applied (the labeller would start with
+    missing labels and no statistics): the next qualifying frame is tried at once."""
+    from concurrent.futures import Future
+
+    from reconstruct_node.live import LiveReconstructor
+
+    cams = _rig(4)
+    frames, _ = project_dots(cams, _walk(0.5), noise_px=0.1, seed=2)
+    rec = LiveReconstructor(cams, async_init=True)
+    try:
+        fut = Future()
+        fut.set_result((np.arange(18), 1.0))  # a confident labelling...
+        rec._job = (0, np.arange(10_000, 10_018), fut)  # ...of threads that no longer exist
+        rec._last_submit = 0
+        uv = {c.id: frames[0][i] for i, c in enumerate(cams)}
+        rec.step(0, uv)
+        st = rec.labeller.state
+        assert not st.initialized and not st.label_of
+        assert [e["event"] for e in st.events] == ["initial_stale"]
+        assert rec._last_submit is None or rec._job is not None  # retried, not in 30 frames
+    finally:
+        rec.close()
+
+
 def test_node_rejects_uncalibrated_studio():
     from common.errors import InputError
 
