@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-EXIT_RE = re.compile(r"capture-\S+: (\d+) frames, \d+ dots, dropped (\d+)")
+EXIT_RE = re.compile(r"capture-\S+: (\d+) frames, \d+ dots, dropped (\d+).*?"
+                     r"(?:cpu ([0-9.]+) s in ([0-9.]+) s)?$", re.M)
 
 
 def main(argv=None) -> int:
@@ -151,6 +152,8 @@ def main(argv=None) -> int:
                "seq_gaps": s["gaps"], "bad_messages": s["bad"], "dropped_by_node": s["dropped"],
                "node_frames": int(mm.group(1)) if mm else None,
                "node_dropped_total": int(mm.group(2)) if mm else None,
+               "node_cpu_pct": (100.0 * float(mm.group(3)) / float(mm.group(4))
+                                if mm and mm.group(3) and float(mm.group(4)) > 0 else None),
                "recv_latency_p50_ms": float(np.percentile(lat, 50)),
                "recv_latency_p99_ms": float(np.percentile(lat, 99)),
                "recv_latency_max_ms": float(np.max(lat))}
@@ -207,15 +210,17 @@ def _table(summary: dict) -> str:
             f"{max(summary['load_average_samples']):.2f} (1-min, sampled every 10 s)"
             + (f"; node args {' '.join(summary['node_args'])}" if summary["node_args"] else ""))
     cols = ("camera", "msgs", "Hz", "gaps", "dropped", "pub p50", "pub p99", "pub max",
-            ">1ms %", "recv p50", "recv p99", "recv max")
-    lines = [head, "capture->publish (pub, node) and capture->receive (recv, this process), ms",
+            ">1ms %", "recv p50", "recv p99", "recv max", "cpu %")
+    lines = [head, "capture->publish (pub, node) and capture->receive (recv, this process), ms; "
+             "cpu: the node loop's CPU time, % of one core",
              " ".join(f"{c:>9}" for c in cols)]
     for r in summary["rows"]:
         vals = (r["camera"], str(r["messages"]), f(r["rate_hz"], "{:.1f}"), str(r["seq_gaps"]),
                 str(r["dropped_by_node"]), f(r.get("publish_latency_p50_ms")),
                 f(r.get("publish_latency_p99_ms")), f(r.get("publish_latency_max_ms"), "{:.2f}"),
                 f(r.get("publish_over_1ms_pct"), "{:.2f}"), f(r["recv_latency_p50_ms"]),
-                f(r["recv_latency_p99_ms"]), f(r["recv_latency_max_ms"], "{:.2f}"))
+                f(r["recv_latency_p99_ms"]), f(r["recv_latency_max_ms"], "{:.2f}"),
+                f(r.get("node_cpu_pct"), "{:.1f}"))
         lines.append(" ".join(f"{v:>9}" for v in vals))
     for cam, p99s in summary["minute_publish_p99_ms"].items():
         lines.append(f"{cam} capture->publish p99 per minute (ms): "
