@@ -226,7 +226,10 @@ def main(argv: list[str] | None = None) -> int:
                 hb.extra = {"frames": node.seq,
                             "incomplete": node.asm.counters["incomplete"],
                             "late": node.asm.counters["late"], "lost": node.lost,
-                            "skipped": node.skipped, **node.breakdown()}
+                            "skipped": node.skipped, **node.breakdown(),
+                            "initial_labelling": [e["event"] for e in
+                                                  node.rec.labeller.state.events
+                                                  if e["event"].startswith("initial")][-5:]}
             hb.publish_if_due(pub)
     finally:
         hb.state = "stopped"

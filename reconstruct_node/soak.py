@@ -306,7 +306,7 @@ def summary(args, log: _Log, extra: dict) -> dict:
                 "incomplete")
     keys = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late", "incomplete",
             "capture_to_arrival_p50_ms", "capture_to_arrival_p99_ms", "in_node_p50_ms",
-            "in_node_p99_ms")
+            "in_node_p99_ms", "initial_labelling")
     out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate,
            "node_nice": args.node_nice, **extra,
            "markers_received": len(log.lat),
