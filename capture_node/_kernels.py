@@ -474,7 +474,36 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
     nx = x1 - x0 + 1
     ny = y1 - y0 + 1
     # scratch rows (no allocation per dot): profiles, then erf / Gaussian / offset at the edges
-    if bg.shape[0] == 1:
+    if bg.shape[0] == 1 and nx == 7 and ny == 7:
+        # scalar background, full block (the common case): integer sums in registers
+        b0 = bg[0, 0]
+        c0 = c1 = c2 = c3 = c4 = c5 = c6 = np.int64(0)
+        for j in range(7):
+            y = y0 + j
+            q0 = np.int64(img[y, x0])
+            q1 = np.int64(img[y, x0 + 1])
+            q2 = np.int64(img[y, x0 + 2])
+            q3 = np.int64(img[y, x0 + 3])
+            q4 = np.int64(img[y, x0 + 4])
+            q5 = np.int64(img[y, x0 + 5])
+            q6 = np.int64(img[y, x0 + 6])
+            c0 += q0
+            c1 += q1
+            c2 += q2
+            c3 += q3
+            c4 += q4
+            c5 += q5
+            c6 += q6
+            scr[1, j] = (q0 + q1 + q2 + q3 + q4 + q5 + q6) - 7 * b0
+        scr[0, 0] = c0 - 7 * b0
+        scr[0, 1] = c1 - 7 * b0
+        scr[0, 2] = c2 - 7 * b0
+        scr[0, 3] = c3 - 7 * b0
+        scr[0, 4] = c4 - 7 * b0
+        scr[0, 5] = c5 - 7 * b0
+        scr[0, 6] = c6 - 7 * b0
+        bmean = b0
+    elif bg.shape[0] == 1:
         # scalar background: integer sums of the raw block, background subtracted once
         b0 = bg[0, 0]
         for i in range(nx):
@@ -982,6 +1011,59 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
 
 
 @njit(cache=True)
+def _sort_by_key(out, n):
+    """Rows out[:n] in increasing key (column 3); they come in raster order already, so this is
+    a check (an insertion sort would repair any row out of place)."""
+    for i in range(1, n):
+        if out[i, 3] < out[i - 1, 3]:
+            j = i
+            while j > 0 and out[j, 3] < out[j - 1, 3]:
+                for c in range(OUT_COLS):
+                    t = out[j, c]
+                    out[j, c] = out[j - 1, c]
+                    out[j - 1, c] = t
+                j -= 1
+
+
+@njit(cache=True)
+def _brightest(out, n, k):
+    """Mask of the k rows of out[:n] with the largest peak (column 2), ties to the lower row
+    (a stable bottom-up merge sort of the row indices by decreasing peak)."""
+    idx = np.arange(n)
+    tmp = np.empty(n, np.int64)
+    width = 1
+    while width < n:
+        for lo in range(0, n, 2 * width):
+            mid = min(lo + width, n)
+            hi = min(lo + 2 * width, n)
+            i = lo
+            j = mid
+            t = lo
+            while i < mid and j < hi:
+                if out[idx[j], 2] > out[idx[i], 2]:
+                    tmp[t] = idx[j]
+                    j += 1
+                else:
+                    tmp[t] = idx[i]
+                    i += 1
+                t += 1
+            while i < mid:
+                tmp[t] = idx[i]
+                i += 1
+                t += 1
+            while j < hi:
+                tmp[t] = idx[j]
+                j += 1
+                t += 1
+        idx, tmp = tmp, idx
+        width *= 2
+    keep = np.zeros(n, np.bool_)
+    for q in range(k):
+        keep[idx[q]] = True
+    return keep
+
+
+@njit(cache=True)
 def detect_select(img, words, use_words, bg, mask, use_mask, params, visit, out):
     """:func:`detect_frame`, then the ``max_dots`` brightest in raster order as (N, 3) float32.
 
@@ -990,19 +1072,23 @@ def detect_select(img, words, use_words, bg, mask, use_mask, params, visit, out)
     max_dots = int(params[7])
     n, rej, vid = detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out)
     stored = min(n, out.shape[0])
-    rows = out[:stored]
-    order = np.argsort(rows[:, 3], kind="mergesort")
+    # rows are found in raster order; (hand-written sorts here: numba's np.sort / np.argsort
+    # were about a third of the cold compilation time)
+    _sort_by_key(out, stored)
     keep_n = min(stored, max_dots)
+    sel = np.empty(keep_n, np.int64)
     if stored > max_dots:
-        # brightest max_dots, ties broken by raster order (stable sort of the raster-ordered rows)
-        neg = np.empty(stored)
+        # the brightest max_dots, ties broken by raster order, kept in raster order
+        keep = _brightest(out, stored, max_dots)
+        q = 0
         for i in range(stored):
-            neg[i] = -rows[order[i], 2]
-        b = np.argsort(neg, kind="mergesort")[:max_dots]
-        b.sort()
-        sel = order[b]
+            if keep[i]:
+                sel[q] = i
+                q += 1
     else:
-        sel = order
+        for i in range(keep_n):
+            sel[i] = i
+    rows = out
     dots = np.empty((keep_n, 3), np.float32)
     for i in range(keep_n):
         r = sel[i]
