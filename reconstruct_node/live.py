@@ -26,9 +26,14 @@ from common.conventions import MARKERS
 from common.messages import encode, topic
 
 from .correspond import Grouper, MatchRules, SegmentTable
-from .label import Labeller, LabelRules
+from .label import Labeller, LabelRules, LabelState
 from .offline import rays_of, shift_to_studio_time
 from .segments import SegmentRules, SegmentTracker
+
+
+#: live (async_init): frames in a row with fewer than half of >= 9 points labelled before the
+#: labelling starts again from the anatomical search (2 s at 60 Hz)
+RELABEL_FRAMES = 120
 
 
 class FrameAssembler:
@@ -183,6 +188,7 @@ class LiveReconstructor:
         self._job = None  # (frame, tids, future) of the running initial-labelling search
         self._merged_since: dict[int, int] = {}  # gone -> keep, while a job runs
         self._last_submit: int | None = None
+        self._poor = 0  # frames in a row with most points unlabelled (async_init recovery)
         if async_init:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
@@ -199,6 +205,30 @@ class LiveReconstructor:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
+
+    def _watch_labels(self, t: int, lab: np.ndarray) -> None:
+        """Live recovery (async_init): once labelled, if for ``RELABEL_FRAMES`` frames in a row
+        fewer than half of the points (at least 9) carry a label (threads broken by a burst of
+        dropped or skipped frames, whose successors the distance statistics cannot place yet),
+        start the labelling again from the anatomical search."""
+        st = self.labeller.state
+        if not st.initialized:
+            self._poor = 0
+            return
+        P = len(lab)
+        if P >= len(MARKERS) // 2 and int((lab >= 0).sum()) < P // 2:
+            self._poor += 1
+        else:
+            self._poor = 0
+        if self._poor >= RELABEL_FRAMES:
+            events = st.events
+            self.labeller.state = LabelState()
+            self.labeller.state.events = events
+            self.labeller.state.events.append({"frame": int(t), "event": "initial_again",
+                                               "labelled": int((lab >= 0).sum()), "points": P})
+            self.labeller._swap_run[:] = 0
+            self._last_submit = None
+            self._poor = 0
 
     def _async_label(self, t: int, tids: np.ndarray, xyz: np.ndarray,
                      merged: list) -> np.ndarray:
@@ -291,6 +321,8 @@ class LiveReconstructor:
             lab = self._async_label(t, fr.tids, fr.xyz_m, fr.merged)
         else:
             lab = self.labeller.step(t, fr.tids, fr.xyz_m)
+        if self._pool is not None:
+            self._watch_labels(t, lab)
         M = len(MARKERS)
         xyz = np.full((M, 3), np.nan)
         res = np.full(M, np.nan)

@@ -196,6 +196,38 @@ def test_async_initial_labelling_of_ended_threads_is_retried():
         rec.close()
 
 
+def test_live_labelling_starts_again_when_most_labels_are_lost():
+    """async_init: a labeller left with most points unlabelled (threads broken by a burst of
+    skipped frames) for RELABEL_FRAMES frames starts again from the anatomical search."""
+    from reconstruct_node import live
+
+    cams = _rig(4)
+    frames, _ = project_dots(cams, _walk(4.0), noise_px=0.1, seed=2)
+    rec = live.LiveReconstructor(cams, async_init=True)
+    try:
+        t_end = time.monotonic() + 120
+        n_lab = []
+        wiped = None
+        for k, fr in enumerate(frames):
+            if rec._job is not None:
+                while not rec._job[2].done() and time.monotonic() < t_end:
+                    time.sleep(0.01)
+            if wiped is None and k >= 30 and rec.labeller.state.initialized:
+                wiped = k  # every label lost at once, statistics too few to place them again
+                rec.labeller.state.label_of.clear()
+                rec.labeller.state.n[:] = 0
+            out = rec.step(k, {c.id: fr[i] for i, c in enumerate(cams)})
+            n_lab.append(int(np.isfinite(out.xyz_m[:, 0]).sum()))
+        ev = [e["event"] for e in rec.labeller.state.events if e["event"].startswith("initial")]
+        assert wiped is not None and ev[:2] == ["initial", "initial_again"], ev
+        again = next(e["frame"] for e in rec.labeller.state.events
+                     if e["event"] == "initial_again")
+        assert again - wiped <= live.RELABEL_FRAMES + 2
+        assert np.mean(n_lab[again + 10:]) > 12  # labelled again
+    finally:
+        rec.close()
+
+
 def test_node_rejects_uncalibrated_studio():
     from common.errors import InputError
 
