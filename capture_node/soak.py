@@ -257,7 +257,8 @@ def _plot(summary: dict, per: dict, logs, out: Path) -> None:
     fig.suptitle(f"{summary['nodes']} capture nodes, {summary['width']}x{summary['height']} @ "
                  f"{summary['fps']:.0f} Hz, {summary['seconds']:.0f} s, load average "
                  f"{min(summary['load_average_samples']):.1f}-"
-                 f"{max(summary['load_average_samples']):.1f}")
+                 f"{max(summary['load_average_samples']):.1f}"
+                 + (f", node args {' '.join(summary['node_args'])}" if summary["node_args"] else ""))
     fig.tight_layout()
     fig.savefig(str(out), dpi=90)
     plt.close(fig)
