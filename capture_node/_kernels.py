@@ -850,7 +850,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     stack = np.empty((MAX_PLATEAU, 2), np.int32)
     f = np.empty((3, 3))
     a3 = np.empty((3, 3))
-    pend = np.empty((max(K, 64), 15))
+    pend = np.empty((64, 15))  # flushed through _finish when full
     nbv = np.empty(6, np.int64)
     blk = np.empty((3, 3))
     npend = 0
