@@ -36,6 +36,7 @@ Letters: M = 18 markers, P points in a frame.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass, field
 
@@ -89,52 +90,124 @@ class LabelRules:
     init_max_cost: float = 6.0  # mean squared z-score of the anatomical fit
     template_sigma_m: float = 0.06
     init_every: int = 30  # live: frames between two initial-labelling attempts
+    # markers a frame may miss for the initial labelling (anatomy with gaps); a labelling of
+    # a frame with gaps is only a proposal until a second frame agrees (init_confirm later)
+    init_missing: int = 1
+    # a label whose cost used mirrored statistics (never seen with its own partners: e.g. the
+    # markers the initial labelling left out) must fit better than max_cost
+    mirror_max_cost: float = 6.0
+    init_confirm: int = 5
+    init_agree: int = 12  # threads both labellings must label alike
 
 
 def _d(a, b):
     return np.linalg.norm(a - b, axis=-1)
 
 
-def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto") -> tuple[np.ndarray, float]:
+@functools.lru_cache(maxsize=None)
+def _perms(n: int, k: int) -> np.ndarray:
+    """All ordered k-subsets of range(n) as an (n!/(n-k)!, k) array (cached: it is hot)."""
+    return np.array(list(itertools.permutations(range(n), k)), dtype=np.int64).reshape(-1, k)
+
+
+#: cost of a template term that involves a gap (a missing marker): the expected squared
+#: z-score, so that leaving a point out is never cheaper than fitting it
+GAP_TERM = 4.0
+
+
+def _z2(d, m, sig):
+    """Squared z-score of distances d against m; GAP_TERM where a distance involves a gap."""
+    z = ((d - m) / sig) ** 2
+    return np.where(np.isnan(z), GAP_TERM, z)
+
+
+def _skip(A, B, Cp, tmpl_ac, sig):
+    """Chain a-b-c with b a gap and a, c present: the a-c distance replaces b-c's gap term.
+
+    Without it a lone end point would rather take the middle label (one fitted
+    term and one gap) than its own (two gap terms): a toe taken for its ankle.
+    """
+    A, B, Cp = np.broadcast_arrays(A, B, Cp)
+    on = np.isnan(B[..., 0]) & ~np.isnan(A[..., 0]) & ~np.isnan(Cp[..., 0])
+    return np.where(on, _z2(_d(A, Cp), tmpl_ac, sig) - GAP_TERM, 0.0)
+
+
+def _tdist(a: str, b: str) -> float:
+    return float(np.linalg.norm(TEMPLATE_XYZ[MI[a]] - TEMPLATE_XYZ[MI[b]]))
+
+
+def _gaps_canonical(rows: np.ndarray, gap_rank: np.ndarray) -> np.ndarray:
+    """Rows (n, k) that use the gaps (padding points) in rank order from the lowest free one.
+
+    All gaps are alike: without this every labelling with g gaps would be
+    searched g! times (and again per stage).  ``gap_rank`` is the rank of each
+    point among the gaps still free (-1 for a real point).
+    """
+    r = gap_rank[rows]
+    isg = r >= 0
+    want = np.cumsum(isg, axis=1) - 1
+    return ~(isg & (r != want)).any(axis=1)
+
+
+#: limb chains, proximal first: with a gap, the points next to and beyond it are not labelled
+CHAINS = (("LELB", "LWRI"), ("RELB", "RWRI"), ("LHIP", "LKNE", "LANK", "LTOE"),
+          ("RHIP", "RKNE", "RANK", "RTOE"))
+#: vertical spread of NECK, LSHO, RSHO allowed in a frame with gaps (template: 0.05 m), per
+#: unit of the head-height scale
+UPPER_SPREAD = 0.15
+
+
+def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int = 0
+                   ) -> tuple[np.ndarray, float]:
     """Label points of one frame from the anatomy of the 18-marker set.
 
     Parameters
     ----------
-    xyz_m : (P, 3) ndarray, P >= 18 (world, Z up)
+    xyz_m : (P, 3) ndarray, 18 - max_missing <= P <= 20 (world, Z up)
     start_pose : ``"auto"``, ``"standing"`` or ``"t-pose"``
+    max_missing : int
+        Markers that may be missing from the frame (occluded).  The frame is
+        padded with that many *gaps* that any label below the head may take;
+        a term of the cost that involves a gap is left out.  The three head
+        markers must be present (they are the three highest points).
 
     Returns
     -------
     labels : (P,) int ndarray
         Index into :data:`~common.conventions.MARKERS`, -1 for points left over.
     cost : float
-        Mean squared z-score of the template segment lengths (lower is better;
-        inf when no labelling was found).
+        Mean squared z-score of the template segment lengths over the pairs
+        present (lower is better; inf when no labelling was found).
     """
     if start_pose not in ("auto", "standing", "t-pose"):
         raise ValueError(f"start_pose must be auto|standing|t-pose, got {start_pose!r}")
     X = np.asarray(xyz_m, float)
     P = len(X)
-    if P < M or P > M + 2 or not np.isfinite(X).all():
+    if X.ndim != 2 or P < M - max(int(max_missing), 0) or P > M + 2 or not np.isfinite(X).all():
         return np.full(P, -1), np.inf
-    order = np.argsort(-X[:, 2])
+    n_gap = max(M - P, 0)
+    if n_gap:
+        X = np.concatenate([X, np.full((n_gap, 3), np.nan)])
+    gap = np.arange(len(X)) >= P
+    order = np.argsort(-X[:P, 2])  # real points, highest first
     scale = float(np.mean(X[order[:3], 2])) / 1.67
     tmpl = {(a, b): scale * float(np.linalg.norm(TEMPLATE_XYZ[MI[a]] - TEMPLATE_XYZ[MI[b]]))
             for a, b in RIGID}
     sig = 0.04 * max(scale, 0.5)
+    wide = 1  # beam widening for gaps (tried 2: slower, no more right labellings)
 
-    def seg_cost(assign: dict, pairs) -> float:
-        c = 0.0
-        for a, b in pairs:
-            if a in assign and b in assign:
-                c += ((np.linalg.norm(X[assign[a]] - X[assign[b]]) - tmpl[(a, b)]) / sig) ** 2
-        return c
+    def ranks(free) -> np.ndarray:
+        rk = np.full(len(X), -1)
+        g = sorted(i for i in free if gap[i])
+        rk[g] = np.arange(len(g))
+        return rk
 
     best = (np.inf, None)
     head = order[:3]
     # FHEAD is opposite the widest edge of the head triangle (LHEAD-RHEAD, the head's width)
     opp = np.array([np.linalg.norm(X[head[(f + 1) % 3]] - X[head[(f + 2) % 3]]) for f in range(3)])
     fs = [f for f in np.argsort(-opp) if opp.max() - opp[f] < 0.01]
+    gaps_all = np.flatnonzero(gap).tolist()
     for f in fs:
         F = head[f]
         a, b = [head[i] for i in range(3) if i != f]
@@ -146,80 +219,111 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto") -> tuple[np.ndar
         fwd /= np.linalg.norm(fwd)
         left = np.cross([0, 0, 1.0], fwd)
         L, R = (a, b) if (X[a] - mid) @ left > 0 else (b, a)
-        asg = {"FHEAD": F, "LHEAD": L, "RHEAD": R}
-        hc = seg_cost(asg, RIGID[:3])
+        hc = sum(((np.linalg.norm(X[p] - X[q]) - tmpl[(na, nb)]) / sig) ** 2
+                 for (na, nb), (p, q) in zip(RIGID[:3], ((F, L), (F, R), (L, R))))
         center = mid
-        rest = [i for i in order if i not in (F, L, R)]
-        # neck and shoulders among the highest of the rest
-        top = rest[:7]
-        ups = []
-        for n, ls, rs in itertools.permutations(top, 3):
-            lat_l = (X[ls] - center) @ left
-            lat_r = (X[rs] - center) @ left
-            if not (lat_l > 0 > lat_r):
-                continue
-            a2 = dict(asg, NECK=n, LSHO=ls, RSHO=rs)
-            c = seg_cost(a2, RIGID[3:6])
-            c += ((X[n] - center) @ fwd > 0.02) * 4.0  # the neck is behind the head's centre
-            ups.append((c, a2))
-        ups.sort(key=lambda u: u[0])
-        for uc, a2 in ups[:3]:
-            rest2 = np.array([i for i in rest if i not in (a2["NECK"], a2["LSHO"], a2["RSHO"])])
-            torso = X[a2["NECK"]]
-            left_t = X[a2["LSHO"]] - X[a2["RSHO"]]
-            left_t[2] = 0
-            left_t /= max(np.linalg.norm(left_t), 1e-9)
+        rest = [int(i) for i in order if i not in (F, L, R)]
+        # neck and shoulders (NECK, LSHO, RSHO) among the highest of the rest; never gaps:
+        # the limb chains hang from them, and a gap there lets the whole body slide up
+        top = np.array(rest[:7])
+        pp = top[_perms(len(top), 3)]
+        pp = pp[_gaps_canonical(pp, ranks(top))]
+        lat = (X[pp] - center) @ left
+        pp = pp[~(lat[:, 1] <= 0) & ~(lat[:, 2] >= 0)]  # left shoulder left, right right
+        Xn, Xl, Xr = X[pp[:, 0]], X[pp[:, 1]], X[pp[:, 2]]
+        uc_all = _z2(_d(Xn, Xl), tmpl[("NECK", "LSHO")], sig) \
+            + _z2(_d(Xn, Xr), tmpl[("NECK", "RSHO")], sig) \
+            + _z2(_d(Xl, Xr), tmpl[("LSHO", "RSHO")], sig)
+        uc_all += 4.0 * ((Xn - center) @ fwd > 0.02)  # the neck is behind the head's centre
+        for u in np.argsort(uc_all, kind="stable")[:3 * wide]:
+            n_, ls, rs = (int(v) for v in pp[u])
+            uc = float(uc_all[u])
+            a2 = {"FHEAD": F, "LHEAD": L, "RHEAD": R, "NECK": n_, "LSHO": ls, "RSHO": rs}
+            rest2 = np.array([i for i in rest + gaps_all if i not in (n_, ls, rs)])
+            # the trunk's reference point and directions, from what is present
+            if not gap[n_]:
+                torso = X[n_]
+            elif not (gap[ls] or gap[rs]):
+                torso = 0.5 * (X[ls] + X[rs])
+            else:
+                torso = center
+            if not (gap[ls] or gap[rs]):
+                left_t = X[ls] - X[rs]
+                left_t[2] = 0
+                left_t /= max(np.linalg.norm(left_t), 1e-9)
+            else:
+                left_t = left
             fwd_t = np.cross(left_t, [0, 0, 1.0])  # the trunk's forward direction
             # arms: ordered (LELB, LWRI, RELB, RWRI) over the rest, vectorized
-            perms = np.array(list(itertools.permutations(range(len(rest2)), 4)))
+            perms = _perms(len(rest2), 4)
             idx = rest2[perms]
+            idx = idx[_gaps_canonical(idx, ranks(rest2))]
             Pp = X[idx]  # (n, 4, 3)
-            c = ((_d(Pp[:, 0], X[a2["LSHO"]]) - tmpl[("LSHO", "LELB")]) / sig) ** 2
-            c += ((_d(Pp[:, 1], Pp[:, 0]) - tmpl[("LELB", "LWRI")]) / sig) ** 2
-            c += ((_d(Pp[:, 2], X[a2["RSHO"]]) - tmpl[("RSHO", "RELB")]) / sig) ** 2
-            c += ((_d(Pp[:, 3], Pp[:, 2]) - tmpl[("RELB", "RWRI")]) / sig) ** 2
+            c = _z2(_d(Pp[:, 0], X[ls]), tmpl[("LSHO", "LELB")], sig)
+            c += _z2(_d(Pp[:, 1], Pp[:, 0]), tmpl[("LELB", "LWRI")], sig)
+            c += _z2(_d(Pp[:, 2], X[rs]), tmpl[("RSHO", "RELB")], sig)
+            c += _z2(_d(Pp[:, 3], Pp[:, 2]), tmpl[("RELB", "RWRI")], sig)
+            if n_gap:  # the shoulder-wrist distance depends on the elbow angle: loose
+                c += _skip(X[ls], Pp[:, 0], Pp[:, 1], scale * _tdist("LSHO", "LWRI"), 3 * sig)
+                c += _skip(X[rs], Pp[:, 2], Pp[:, 3], scale * _tdist("RSHO", "RWRI"), 3 * sig)
             lat = (Pp - torso) @ left
             c += 4.0 * ((lat[:, 0] < 0).astype(float) + (lat[:, 2] > 0))
             c += 1.0 * ((lat[:, 1] < 0).astype(float) + (lat[:, 3] > 0))
             if start_pose == "standing":
                 c += 4.0 * ((Pp[:, 1, 2] > Pp[:, 0, 2]).astype(float) + (Pp[:, 3, 2] > Pp[:, 2, 2]))
             elif start_pose == "t-pose":
-                c += (((Pp[:, :, 2] - X[a2["LSHO"], 2]) / sig) ** 2).sum(axis=1)
-            for k in np.argsort(c)[:10]:
+                zs = X[ls, 2] if not gap[ls] else X[rs, 2]
+                c += np.nan_to_num(((Pp[:, :, 2] - zs) / sig) ** 2).sum(axis=1)
+            for k in np.argsort(c, kind="stable")[:10 * wide]:
                 a3 = dict(a2, LELB=idx[k, 0], LWRI=idx[k, 1], RELB=idx[k, 2], RWRI=idx[k, 3])
                 used = set(idx[k].tolist())
                 rest3 = np.array([i for i in rest2 if i not in used])
                 if len(rest3) > 8:
-                    rest3 = rest3[np.argsort(X[rest3, 2])[:8]]
+                    rest3 = rest3[np.argsort(X[rest3, 2])[:8]]  # no gaps when P >= 18
                 if len(rest3) < 8:
                     continue
                 # hips and knees, then ankles and toes
-                lp = np.array(list(itertools.permutations(range(len(rest3)), 4)))
+                lp = _perms(len(rest3), 4)
+                lp = lp[_gaps_canonical(rest3[lp], ranks(rest3))]
                 Q = X[rest3[lp]]  # (n, 4, 3): LHIP RHIP LKNE RKNE
-                cl = ((_d(Q[:, 0], Q[:, 1]) - tmpl[("LHIP", "RHIP")]) / sig) ** 2
-                cl += ((_d(Q[:, 0], X[a3["LSHO"]]) - tmpl[("LSHO", "LHIP")]) / sig) ** 2
-                cl += ((_d(Q[:, 1], X[a3["RSHO"]]) - tmpl[("RSHO", "RHIP")]) / sig) ** 2
-                cl += ((_d(Q[:, 0], Q[:, 2]) - tmpl[("LHIP", "LKNE")]) / sig) ** 2
-                cl += ((_d(Q[:, 1], Q[:, 3]) - tmpl[("RHIP", "RKNE")]) / sig) ** 2
+                cl = _z2(_d(Q[:, 0], Q[:, 1]), tmpl[("LHIP", "RHIP")], sig)
+                cl += _z2(_d(Q[:, 0], X[ls]), tmpl[("LSHO", "LHIP")], sig)
+                cl += _z2(_d(Q[:, 1], X[rs]), tmpl[("RSHO", "RHIP")], sig)
+                cl += _z2(_d(Q[:, 0], Q[:, 2]), tmpl[("LHIP", "LKNE")], sig)
+                cl += _z2(_d(Q[:, 1], Q[:, 3]), tmpl[("RHIP", "RKNE")], sig)
+                if n_gap:
+                    cl += _skip(X[ls], Q[:, 0], Q[:, 2], scale * _tdist("LSHO", "LKNE"), 2 * sig)
+                    cl += _skip(X[rs], Q[:, 1], Q[:, 3], scale * _tdist("RSHO", "RKNE"), 2 * sig)
                 cl += 4.0 * ((Q[:, 2, 2] > Q[:, 0, 2]).astype(float) + (Q[:, 3, 2] > Q[:, 1, 2]))
                 latq = (Q - torso) @ left
                 cl += 4.0 * ((latq[:, 0] < 0).astype(float) + (latq[:, 1] > 0))
                 cl += 1.0 * (latq[:, 2] < latq[:, 3])
-                for j in np.argsort(cl)[:3]:
+                if n_gap:
+                    cl += 4.0 * ((latq[:, 2] < 0).astype(float) + (latq[:, 3] > 0))
+                for j in np.argsort(cl, kind="stable")[:3 * wide]:
                     hk = rest3[lp[j]]
                     rest4 = np.array([i for i in rest3 if i not in set(hk.tolist())])
-                    fp = np.array(list(itertools.permutations(range(len(rest4)), 4)))
+                    fp = _perms(len(rest4), 4)
+                    fp = fp[_gaps_canonical(rest4[fp], ranks(rest4))]
                     Fq = X[rest4[fp]]  # LANK RANK LTOE RTOE
                     cf = np.zeros(len(fp))
                     for s_, sd in enumerate("LR"):
                         kn = X[hk[2 + s_]]
                         an, to = Fq[:, s_], Fq[:, 2 + s_]
-                        cf += ((_d(an, kn) - tmpl[(sd + "KNE", sd + "ANK")]) / sig) ** 2
-                        cf += ((_d(an, to) - tmpl[(sd + "ANK", sd + "TOE")]) / sig) ** 2
+                        cf += _z2(_d(an, kn), tmpl[(sd + "KNE", sd + "ANK")], sig)
+                        cf += _z2(_d(an, to), tmpl[(sd + "ANK", sd + "TOE")], sig)
                         cf += 4.0 * (an[:, 2] > kn[2])
                         cf += 16.0 * (((to - an) @ fwd_t) < 0)  # toes in front of the ankle
+                        if n_gap:
+                            hp = X[hk[s_]]
+                            cf += _skip(hp, kn, an, scale * _tdist(sd + "HIP", sd + "ANK"),
+                                        2 * sig)
+                            cf += _skip(kn, an, to, scale * _tdist(sd + "KNE", sd + "TOE"), sig)
                     latf = (Fq - torso) @ left
                     cf += 1.0 * ((latf[:, 0] < latf[:, 1]).astype(float) + (latf[:, 2] < latf[:, 3]))
+                    if n_gap:  # the pair order is undefined with a gap: each foot on its side
+                        cf += 4.0 * ((latf[:, 0] < 0).astype(float) + (latf[:, 1] > 0)
+                                     + (latf[:, 2] < 0) + (latf[:, 3] > 0))
                     k2 = int(np.argmin(cf))
                     total = hc + uc + c[k] + cl[j] + cf[k2]
                     if total < best[0]:
@@ -233,7 +337,25 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto") -> tuple[np.ndar
         return np.full(P, -1), np.inf
     out = np.full(P, -1)
     for name, i in best[1].items():
-        out[i] = MI[name]
+        if i < P:
+            out[i] = MI[name]
+    if n_gap:
+        a4 = best[1]
+        # the neck and shoulders are the next-highest points after the head: when one of them
+        # is the missing marker, an elbow takes its place and the block spreads vertically
+        up = [a4["NECK"], a4["LSHO"], a4["RSHO"]]
+        zs = X[up, 2]
+        if zs.max() - zs.min() > UPPER_SPREAD * scale or set(order[3:6].tolist()) != set(up):
+            return np.full(P, -1), np.inf
+        # in a limb chain with a gap, the points next to it and beyond it are left unlabelled
+        # (a lone wrist may be the elbow, a lone ankle the toe): their threads are labelled
+        # later from the distance statistics, with the chain's first points as partners
+        for chain in CHAINS:
+            g = [k for k, n in enumerate(chain) if a4[n] >= P]
+            if g:
+                for n in chain[max(g[0] - 1, 0):]:
+                    if a4[n] < P:
+                        out[a4[n]] = -1
     return out, best[0] / len(RIGID)
 
 
@@ -275,16 +397,52 @@ class Labeller:
         self.start_pose = start_pose
         self._swap_run = np.zeros(len(LR_PAIRS), int)
         self._last_try = None
+        self._pending = None  # (frame, {thread: label}) of a labelling with gaps to confirm
 
-    def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray) -> bool:
-        lab, cost = anatomy_labels(xyz, self.start_pose)
-        if not cost < self.rules.init_max_cost:
+    def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray, confirmed: bool = False
+                 ) -> bool:
+        """Initial labelling from the anatomy of frame t (18 points, or fewer: see below).
+
+        A frame with all markers is labelled at once.  A frame missing up to
+        ``init_missing`` markers gives a *proposal* (its gapped limb chains
+        unlabelled); it is accepted when the anatomical labelling of a later
+        frame (full or not) labels at least ``init_agree`` of the same threads
+        alike and none differently; otherwise the later one becomes the proposal.
+        ``confirmed``: the caller checked the frame already (offline, against
+        later frames): accept a labelling with gaps at once.
+        """
+        r = self.rules
+        lab, cost = anatomy_labels(xyz, self.start_pose, r.init_missing)
+        if not cost < r.init_max_cost:
+            self._pending = None
             return False
         st = self.state
-        for p in np.flatnonzero(lab >= 0):
-            st.label_of[int(tids[p])] = int(lab[p])
+        new = {int(tids[p]): int(lab[p]) for p in np.flatnonzero(lab >= 0)}
+        full = len(tids) >= M
+        if not full and not confirmed:
+            prev = self._pending
+            self._pending = (int(t), new)
+            if prev is None or prev[0] >= t:
+                st.events.append({"frame": int(t), "event": "initial_proposal",
+                                  "labels": len(new), "cost": float(cost)})
+                return False
+            common = set(prev[1]) & set(new)
+            if any(prev[1][u] != new[u] for u in common) or len(common) < r.init_agree:
+                st.events.append({"frame": int(t), "event": "initial_proposal",
+                                  "labels": len(new), "cost": float(cost)})
+                return False
+            # threads only the proposal labelled keep its labels where the label is free
+            taken = set(new.values())
+            for u, L in prev[1].items():
+                if u not in new and L not in taken:
+                    new[u] = L
+                    taken.add(L)
+        for u, L in new.items():
+            st.label_of[u] = L
         st.initialized = True
-        st.events.append({"frame": int(t), "event": "initial", "cost": float(cost)})
+        self._pending = None
+        st.events.append({"frame": int(t), "event": "initial", "cost": float(cost),
+                          "labels": len(new), "partial": not full})
         return True
 
     def _costs(self, xyz_u: np.ndarray, cand: list[int], lab: np.ndarray, xyz: np.ndarray,
@@ -295,6 +453,7 @@ class Labeller:
         keep = np.array([l_ not in exclude for l_ in lab.tolist()], bool)
         lab, xyz = lab[keep], xyz[keep]
         out = np.full((len(xyz_u), len(cand)), np.inf)
+        self._borrowed = np.zeros(out.shape, bool)  # the cost used mirrored statistics
         if len(lab) == 0:
             return out
         d = np.linalg.norm(xyz_u[:, None] - xyz[None], axis=2)  # (U, K)
@@ -312,6 +471,7 @@ class Labeller:
             pick = np.argsort(s)[:r.partners]
             z = (d[:, ok][:, pick] - m_[pick]) / s[pick]
             out[:, j] = (z * z).mean(axis=1)
+            self._borrowed[:, j] = mir[ok][pick].any()
         return out
 
     def step(self, t: int, tids: np.ndarray, xyz: np.ndarray) -> np.ndarray:
@@ -322,9 +482,10 @@ class Labeller:
         P = len(tids)
         if not st.initialized:
             # the anatomical search costs tens of ms: try it on at most one frame in init_every
-            due = self._last_try is None or t - self._last_try >= r.init_every \
+            every = r.init_confirm if self._pending is not None else r.init_every
+            due = self._last_try is None or t - self._last_try >= every \
                 or t < self._last_try
-            if P < M or P > M + 2 or not due:
+            if P < M - r.init_missing or P > M + 2 or not due:
                 return np.full(P, -1)
             self._last_try = t
             if not self.try_init(t, tids, xyz):
@@ -349,11 +510,12 @@ class Labeller:
         if len(new) and free:
             known = lab >= 0
             cost = self._costs(xyz[new], free, lab[known], xyz[known], mu, sd)
+            borrowed = self._borrowed
             fin = np.where(np.isfinite(cost), cost, 1e9)
             rows, cols = linear_sum_assignment(fin)
             for i, j in zip(rows, cols):
                 c = cost[i, j]
-                if not c < r.max_cost:
+                if not c < (r.mirror_max_cost if borrowed[i, j] else r.max_cost):
                     continue
                 alt = np.delete(cost[i], j)
                 if alt.size and alt.min() < r.margin * c:
@@ -417,17 +579,21 @@ def canonical_tids(frames) -> list[np.ndarray]:
     return [np.array([find(int(u)) for u in fr.tids], dtype=np.int64) for fr in frames]
 
 
-def _consistent_init(frames, tids, t, start_pose, rules, checks=(3, 6, 9)) -> bool:
-    """Whether the anatomical labelling of frame t agrees with the one of later frames."""
-    lab, cost = anatomy_labels(frames[t].xyz_m, start_pose)
+def _consistent_init(frames, tids, t, start_pose, rules, checks=(3, 6, 9), missing: int = 0
+                     ) -> bool:
+    """Whether the anatomical labelling of frame t agrees with the one of later frames.
+
+    ``missing``: markers frame t and the check frames may miss (anatomy with gaps).
+    """
+    lab, cost = anatomy_labels(frames[t].xyz_m, start_pose, missing)
     if not cost < rules.init_max_cost:
         return False
     ref = {int(u): int(L) for u, L in zip(tids[t], lab) if L >= 0}
     agree = 0
     for k in checks:
-        if t + k >= len(frames) or len(tids[t + k]) < M:
+        if t + k >= len(frames) or len(tids[t + k]) < M - missing:
             continue
-        lab2, c2 = anatomy_labels(frames[t + k].xyz_m, start_pose)
+        lab2, c2 = anatomy_labels(frames[t + k].xyz_m, start_pose, missing)
         if not c2 < rules.init_max_cost:
             return False
         for u, L in zip(tids[t + k], lab2):
@@ -452,6 +618,20 @@ def label_sequence(frames, rules: LabelRules | None = None, start_pose: str = "a
                 and fwd.try_init(t, tids[t], frames[t].xyz_m):
             t_init = t
             break
+    if t_init < 0 and rules.init_missing > 0:
+        # no frame of the take has every marker: the anatomy with gaps, checked against
+        # later frames; the gapped chains are labelled from the statistics afterwards
+        tries = 0
+        for t in range(T):
+            if tries >= 200:  # each try is a few anatomical searches
+                break
+            if M - rules.init_missing <= len(tids[t]) \
+                    and (tries := tries + 1) \
+                    and _consistent_init(frames, tids, t, start_pose, rules,
+                                         missing=rules.init_missing) \
+                    and fwd.try_init(t, tids[t], frames[t].xyz_m, confirmed=True):
+                t_init = t
+                break
     if t_init < 0:
         return SequenceLabels(out, [{"frame": -1, "event": "no initial labelling"}], -1)
     for t in range(t_init, T):

@@ -366,3 +366,66 @@ def test_real_walk_targets():
     assert ev["reconstructed_fraction"] >= 0.995
     assert ev["right_label_fraction"] >= 0.999
     assert ev["rms_over_floor"] <= 1.1
+
+
+# -- initial labelling from frames with a marker missing (issue 5) ------------
+def test_anatomy_labels_with_a_marker_missing():
+    walk = synthetic_walk(2.0, 60.0, seed=1)
+    rng = np.random.default_rng(4)
+    right = 0
+    for t in range(0, 120, 10):
+        for miss in (8, 12, 16):  # LWRI, LKNE, LTOE
+            keep = rng.permutation([i for i in range(18) if i != miss])
+            lab, cost = anatomy_labels(walk[t][keep], max_missing=1)
+            assert not (lab[lab >= 0] != keep[lab >= 0]).any()  # never a wrong label
+            right += cost < LabelRules().init_max_cost and (lab >= 0).sum() >= 14
+            # the default keeps the old contract: 18 points needed
+            assert anatomy_labels(walk[t][keep])[1] == np.inf
+    assert right >= 30  # of 36
+
+
+def _hidden_walk(hide, frames, seconds=4.0):
+    cams = ring_rig(4)
+    xyz = _sim_walk(seconds, 3)
+    xyz[frames, hide] = np.nan
+    dots, _ = project_dots(cams, xyz, noise_px=0.1, seed=5)
+    return cams, xyz, dots
+
+
+def test_live_labelling_of_a_take_whose_first_frames_miss_a_marker():
+    """The first 2 s never show LWRI: labelled from 17 points, LWRI labelled when it appears."""
+    from reconstruct_node.live import LiveReconstructor
+
+    hide = MARKERS.index("LWRI")
+    cams, xyz, dots = _hidden_walk(hide, slice(0, 120))
+    rec = LiveReconstructor(cams)
+    first, wrist, wrong, n = None, None, 0, 0
+    for k, fr in enumerate(dots):
+        out = rec.step(k, {c.id: fr[i] for i, c in enumerate(cams)})
+        ok = np.isfinite(out.xyz_m[:, 0])
+        if ok.any() and first is None:
+            first = k
+        if ok[hide] and wrist is None:
+            wrist = k
+        err = np.linalg.norm(out.xyz_m[ok] - xyz[k][ok], axis=1)
+        wrong += int((np.nan_to_num(err, nan=1.0) > 0.02).sum())
+        n += int(ok.sum())
+    ev = [e for e in rec.labeller.state.events if e["event"] == "initial"]
+    assert ev and ev[0]["partial"]
+    assert first is not None and first < 100  # needed a full frame before: frame >= 120
+    assert wrist is not None and 120 <= wrist < 160
+    assert wrong <= 0.001 * n
+
+
+def test_offline_labelling_when_no_frame_has_every_marker():
+    hide = MARKERS.index("LTOE")
+    cams, xyz, dots = _hidden_walk(hide, slice(None), seconds=3.0)
+    rec = reconstruct_frames(cams, dots)
+    ev = evaluate(rec, xyz, cams, dots)
+    init = [e for e in rec.events if e["event"] == "initial"]
+    assert init and init[0]["partial"]
+    assert ev["right_label_fraction"] >= 0.999 and ev["wrong_labels"] == 0
+    labelled = np.isfinite(rec.xyz_m[..., 0]).mean(axis=0)
+    assert labelled[hide] == 0  # no thread takes the label of the marker never seen
+    others = np.delete(labelled, hide)
+    assert (others > 0.4).all() and (others > 0.9).sum() >= 15  # (RHIP is often occluded)
