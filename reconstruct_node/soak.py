@@ -156,7 +156,9 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
         # cameras with scene time 0 far enough ahead for them to load their kernels
         studio0 = _studio(tmp, cams, ports, node_port, args.rate, [s.replace("EPOCH", "0")
                                                                   for s in specs])
-        procs["reconstruct"] = _start_node(studio0, args.seconds + args.startup + 60, tmp,
+        # its time limit covers the longest wait for the cameras below, and the run
+        wait_s = max(300.0, 3 * args.startup)
+        procs["reconstruct"] = _start_node(studio0, args.seconds + wait_s + 360, tmp,
                                            args.node_nice)
         log = _Log(time.time_ns())
         log_holder.append(log)
@@ -172,7 +174,7 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
         # the measured window starts when every camera publishes (a capture node may take
         # long to start: a cold numba compile after its code changed); counters before it
         # (start-up) are subtracted
-        t_end = time.monotonic() + max(300.0, 3 * args.startup)
+        t_end = time.monotonic() + wait_s
         while len(log.dots) < len(cams) and time.monotonic() < t_end:
             log.take(sub.recv(100))
             dead = [n for n, p in procs.items() if p.poll() is not None]
