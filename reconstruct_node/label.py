@@ -398,6 +398,7 @@ class Labeller:
         self._swap_run = np.zeros(len(LR_PAIRS), int)
         self._last_try = None
         self._pending = None  # (frame, {thread: label}) of a labelling with gaps to confirm
+        self._last_try_full = None
 
     def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray, confirmed: bool = False
                  ) -> bool:
@@ -482,12 +483,18 @@ class Labeller:
         P = len(tids)
         if not st.initialized:
             # the anatomical search costs tens of ms: try it on at most one frame in init_every
-            every = r.init_confirm if self._pending is not None else r.init_every
-            due = self._last_try is None or t - self._last_try >= every \
-                or t < self._last_try
+            # attempts on full frames and on frames with gaps are throttled apart, so that a
+            # proposal never delays the labelling of the next full frame
+            full = P >= M
+            last = self._last_try_full if full else self._last_try
+            every = r.init_every if full or self._pending is None else r.init_confirm
+            due = last is None or t - last >= every or t < last
             if P < M - r.init_missing or P > M + 2 or not due:
                 return np.full(P, -1)
-            self._last_try = t
+            if full:
+                self._last_try_full = t
+            else:
+                self._last_try = t
             if not self.try_init(t, tids, xyz):
                 return np.full(P, -1)
         lab = np.array([st.label_of.get(int(u), -1) for u in tids], dtype=np.int64)
