@@ -115,6 +115,15 @@ def _perms(n: int, k: int) -> np.ndarray:
 GAP_TERM = 4.0
 
 
+def _smallest(c: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k smallest entries of c, in order (ties: lower index first)."""
+    if len(c) > k:
+        part = np.argpartition(c, k)[:k]
+    else:
+        part = np.arange(len(c))
+    return part[np.lexsort((part, c[part]))]
+
+
 def _z2(d, m, sig):
     """Squared z-score of distances d against m; GAP_TERM where a distance involves a gap."""
     z = ((d - m) / sig) ** 2
@@ -189,6 +198,8 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int
     if n_gap:
         X = np.concatenate([X, np.full((n_gap, 3), np.nan)])
     gap = np.arange(len(X)) >= P
+    Dm = np.linalg.norm(X[:, None] - X[None], axis=2)  # (P + gaps) squared, NaN for gaps
+    Z = X[:, 2]
     order = np.argsort(-X[:P, 2])  # real points, highest first
     scale = float(np.mean(X[order[:3], 2])) / 1.67
     tmpl = {(a, b): scale * float(np.linalg.norm(TEMPLATE_XYZ[MI[a]] - TEMPLATE_XYZ[MI[b]]))
@@ -254,27 +265,29 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int
             else:
                 left_t = left
             fwd_t = np.cross(left_t, [0, 0, 1.0])  # the trunk's forward direction
-            # arms: ordered (LELB, LWRI, RELB, RWRI) over the rest, vectorized
-            perms = _perms(len(rest2), 4)
-            idx = rest2[perms]
-            idx = idx[_gaps_canonical(idx, ranks(rest2))]
-            Pp = X[idx]  # (n, 4, 3)
-            c = _z2(_d(Pp[:, 0], X[ls]), tmpl[("LSHO", "LELB")], sig)
-            c += _z2(_d(Pp[:, 1], Pp[:, 0]), tmpl[("LELB", "LWRI")], sig)
-            c += _z2(_d(Pp[:, 2], X[rs]), tmpl[("RSHO", "RELB")], sig)
-            c += _z2(_d(Pp[:, 3], Pp[:, 2]), tmpl[("RELB", "RWRI")], sig)
+            latv = (X - torso) @ left  # lateral offset of every point (NaN for gaps)
+            # arms: ordered (LELB, LWRI, RELB, RWRI) over the rest, vectorized; distances
+            # and heights are looked up in the frame's distance matrix
+            idx = rest2[_perms(len(rest2), 4)]
+            if n_gap:
+                idx = idx[_gaps_canonical(idx, ranks(rest2))]
+            i0, i1, i2, i3 = idx.T
+            c = _z2(Dm[i0, ls], tmpl[("LSHO", "LELB")], sig)
+            c += _z2(Dm[i1, i0], tmpl[("LELB", "LWRI")], sig)
+            c += _z2(Dm[i2, rs], tmpl[("RSHO", "RELB")], sig)
+            c += _z2(Dm[i3, i2], tmpl[("RELB", "RWRI")], sig)
             if n_gap:  # the shoulder-wrist distance depends on the elbow angle: loose
+                Pp = X[idx]  # (n, 4, 3)
                 c += _skip(X[ls], Pp[:, 0], Pp[:, 1], scale * _tdist("LSHO", "LWRI"), 3 * sig)
                 c += _skip(X[rs], Pp[:, 2], Pp[:, 3], scale * _tdist("RSHO", "RWRI"), 3 * sig)
-            lat = (Pp - torso) @ left
-            c += 4.0 * ((lat[:, 0] < 0).astype(float) + (lat[:, 2] > 0))
-            c += 1.0 * ((lat[:, 1] < 0).astype(float) + (lat[:, 3] > 0))
+            c += 4.0 * ((latv[i0] < 0).astype(float) + (latv[i2] > 0))
+            c += 1.0 * ((latv[i1] < 0).astype(float) + (latv[i3] > 0))
             if start_pose == "standing":
-                c += 4.0 * ((Pp[:, 1, 2] > Pp[:, 0, 2]).astype(float) + (Pp[:, 3, 2] > Pp[:, 2, 2]))
+                c += 4.0 * ((Z[i1] > Z[i0]).astype(float) + (Z[i3] > Z[i2]))
             elif start_pose == "t-pose":
                 zs = X[ls, 2] if not gap[ls] else X[rs, 2]
-                c += np.nan_to_num(((Pp[:, :, 2] - zs) / sig) ** 2).sum(axis=1)
-            for k in np.argsort(c, kind="stable")[:10 * wide]:
+                c += np.nan_to_num(((Z[idx] - zs) / sig) ** 2).sum(axis=1)
+            for k in _smallest(c, 10 * wide):
                 a3 = dict(a2, LELB=idx[k, 0], LWRI=idx[k, 1], RELB=idx[k, 2], RWRI=idx[k, 3])
                 used = set(idx[k].tolist())
                 rest3 = np.array([i for i in rest2 if i not in used])
@@ -284,27 +297,30 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int
                     continue
                 # hips and knees, then ankles and toes
                 lp = _perms(len(rest3), 4)
-                lp = lp[_gaps_canonical(rest3[lp], ranks(rest3))]
-                Q = X[rest3[lp]]  # (n, 4, 3): LHIP RHIP LKNE RKNE
-                cl = _z2(_d(Q[:, 0], Q[:, 1]), tmpl[("LHIP", "RHIP")], sig)
-                cl += _z2(_d(Q[:, 0], X[ls]), tmpl[("LSHO", "LHIP")], sig)
-                cl += _z2(_d(Q[:, 1], X[rs]), tmpl[("RSHO", "RHIP")], sig)
-                cl += _z2(_d(Q[:, 0], Q[:, 2]), tmpl[("LHIP", "LKNE")], sig)
-                cl += _z2(_d(Q[:, 1], Q[:, 3]), tmpl[("RHIP", "RKNE")], sig)
                 if n_gap:
+                    lp = lp[_gaps_canonical(rest3[lp], ranks(rest3))]
+                qi = rest3[lp]  # (n, 4): LHIP RHIP LKNE RKNE
+                q0, q1, q2, q3 = qi.T
+                cl = _z2(Dm[q0, q1], tmpl[("LHIP", "RHIP")], sig)
+                cl += _z2(Dm[q0, ls], tmpl[("LSHO", "LHIP")], sig)
+                cl += _z2(Dm[q1, rs], tmpl[("RSHO", "RHIP")], sig)
+                cl += _z2(Dm[q0, q2], tmpl[("LHIP", "LKNE")], sig)
+                cl += _z2(Dm[q1, q3], tmpl[("RHIP", "RKNE")], sig)
+                if n_gap:
+                    Q = X[qi]
                     cl += _skip(X[ls], Q[:, 0], Q[:, 2], scale * _tdist("LSHO", "LKNE"), 2 * sig)
                     cl += _skip(X[rs], Q[:, 1], Q[:, 3], scale * _tdist("RSHO", "RKNE"), 2 * sig)
-                cl += 4.0 * ((Q[:, 2, 2] > Q[:, 0, 2]).astype(float) + (Q[:, 3, 2] > Q[:, 1, 2]))
-                latq = (Q - torso) @ left
-                cl += 4.0 * ((latq[:, 0] < 0).astype(float) + (latq[:, 1] > 0))
-                cl += 1.0 * (latq[:, 2] < latq[:, 3])
+                cl += 4.0 * ((Z[q2] > Z[q0]).astype(float) + (Z[q3] > Z[q1]))
+                cl += 4.0 * ((latv[q0] < 0).astype(float) + (latv[q1] > 0))
+                cl += 1.0 * (latv[q2] < latv[q3])
                 if n_gap:
-                    cl += 4.0 * ((latq[:, 2] < 0).astype(float) + (latq[:, 3] > 0))
-                for j in np.argsort(cl, kind="stable")[:3 * wide]:
+                    cl += 4.0 * ((latv[q2] < 0).astype(float) + (latv[q3] > 0))
+                for j in _smallest(cl, 3 * wide):
                     hk = rest3[lp[j]]
                     rest4 = np.array([i for i in rest3 if i not in set(hk.tolist())])
                     fp = _perms(len(rest4), 4)
-                    fp = fp[_gaps_canonical(rest4[fp], ranks(rest4))]
+                    if n_gap:
+                        fp = fp[_gaps_canonical(rest4[fp], ranks(rest4))]
                     Fq = X[rest4[fp]]  # LANK RANK LTOE RTOE
                     cf = np.zeros(len(fp))
                     for s_, sd in enumerate("LR"):
