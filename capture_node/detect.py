@@ -52,6 +52,7 @@ BACKGROUND_STRIDE = 8
 _STORE_FACTOR = 4
 _U8 = np.dtype(np.uint8)
 _U16 = np.dtype(np.uint16)
+_U64 = np.dtype(np.uint64)
 
 
 def _check_frame(frame, width, height):
@@ -226,11 +227,9 @@ class Detector:
         p[1] = math.floor(self.background_level + self.threshold_level)
         p[9] = self.background_level
 
-    def _run(self, *args):
-        """``detect_select(*args)``; numba's typed entry point of the frame's type is kept, so
-        that the argument types are resolved once per frame type, not on every call."""
-        frame = args[0]
-        key = (frame.dtype.num, frame.flags.writeable, frame.flags.aligned)
+    def _run(self, key, *args):
+        """``detect_select(*args)``; numba's typed entry point of the frame's type ``key`` is
+        kept, so that the argument types are resolved once per frame type, not on every call."""
         fn = self._entry.get(key)
         if fn is not None:
             return fn(*args)
@@ -262,12 +261,15 @@ class Detector:
         dots : (N, 3) float32 ndarray
             ``[u, v, peak]`` rows, raster order of the dot pixel.
         """
-        if not (frame.__class__ is np.ndarray and frame.shape == self._shape
-                and frame.flags.c_contiguous):
-            frame = _check_frame(frame, self.width, self.height)
-        if frame.dtype is not _U8 and frame.dtype is not _U16:
-            frame = _check_frame(frame, self.width, self.height)  # raises, or a native dtype
-        dt = frame.dtype.num
+        fl = frame.flags if frame.__class__ is np.ndarray else None
+        dt = frame.dtype if fl is not None else None
+        if (fl is None or frame.shape != self._shape or not fl.c_contiguous
+                or (dt is not _U8 and dt is not _U16)):
+            frame = _check_frame(frame, self.width, self.height)  # raises if it cannot do
+            fl = frame.flags
+            dt = frame.dtype
+        dt = dt.num
+        key = (dt, fl.writeable, fl.aligned)
         if self._frames % BACKGROUND_EVERY == 0 and (self._auto_bg or self._auto_thr):
             self._update_background(frame)
             self._set_levels()
@@ -278,11 +280,11 @@ class Detector:
             p[8] = 0
         if dt == _U8.num and self._word_path:
             dots, over, rej, n, vid = self._run(
-                frame, frame.view(np.uint64), True, self._bg, self._mask, self._use_mask, p,
+                key, frame, frame.view(_U64), True, self._bg, self._mask, self._use_mask, p,
                 self._visit, self._out)
         else:
             dots, over, rej, n, vid = self._run(
-                frame, self._nowords, False, self._bg, self._mask, self._use_mask, p,
+                key, frame, self._nowords, False, self._bg, self._mask, self._use_mask, p,
                 self._visit, self._out)
         p[8] = vid
         self.overflow = over
