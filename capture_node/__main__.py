@@ -204,11 +204,12 @@ class PacedSource:
 
 def open_node_source(s: Settings, args):
     """The frame source of the node; a camera that cannot be opened starts ``lost``."""
-    from .sources import LiveSource, V4L2Device, open_source
+    from .sources import LiveSource, make_v4l2_device, open_source
 
     spec = s.source
-    if spec.startswith("v4l2:"):
-        dev = V4L2Device(spec[5:], s.width, s.height, s.fps, s.pixel_format, s.exposure, s.gain)
+    if spec.startswith(("v4l2:", "v4l2cv:")):
+        # v4l2: the ioctl backend (driver sequence numbers), v4l2cv: OpenCV's V4L2 backend
+        dev = make_v4l2_device(spec, s.width, s.height, s.fps, s.pixel_format, s.exposure, s.gain)
         # a camera that cannot be opened starts lost and is retried with backoff
         return LiveSource(spec, dev, s.fps, raise_on_first=False)
     src = open_source(spec, width=s.width, height=s.height, fps=s.fps, rate_hz=s.fps,

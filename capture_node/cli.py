@@ -22,7 +22,8 @@ CAMERA_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 def register(sub) -> None:
     p = sub.add_parser("detect", help="run the capture node's dot detection offline",
                        description=__doc__.splitlines()[0])
-    p.add_argument("--source", required=True, help="v4l2:/dev/videoN, video:PATH, images:GLOB, "
+    p.add_argument("--source", required=True, help="v4l2:/dev/videoN (ioctl backend), "
+                   "v4l2cv:/dev/videoN (OpenCV backend), video:PATH, images:GLOB, "
                    "sim:SPEC or replay:SESSION")
     p.add_argument("--camera", required=True, help="camera id ([A-Za-z0-9_-]+)")
     p.add_argument("--out", required=True, help="session directory")

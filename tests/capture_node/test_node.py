@@ -311,9 +311,11 @@ def test_node_process_publishes_and_stops_on_sigterm(tmp_path, endpoint, spawn_c
     assert f"capture-c1: {len(log)} frames" in p.stderr.read()
 
 
-def test_node_with_missing_camera_reports_lost(tmp_path, endpoint, spawn_cli):
+@pytest.mark.parametrize("scheme", ["v4l2", "v4l2cv"])
+def test_node_with_missing_camera_reports_lost(tmp_path, endpoint, spawn_cli, scheme):
+    # both camera backends, the ioctl one (v4l2:) and OpenCV's (v4l2cv:), start lost and retry
     ep = endpoint()
-    p = spawn_cli("--camera", "c9", "--source", "v4l2:/dev/video-none", "--publish", ep,
+    p = spawn_cli("--camera", "c9", "--source", f"{scheme}:/dev/video-none", "--publish", ep,
                   module="capture_node")
     got = _collect(ep, 20, until=lambda o: any(t.startswith("status/") for t, _ in o))
     assert p.poll() is None
