@@ -130,17 +130,19 @@ def _z2(d, m, sig):
     return np.where(np.isnan(z), GAP_TERM, z)
 
 
-def _skip(A, B, Cp, tmpl_ac, sig):
+def _skip(Dm, gap, a, b, c, tmpl_ac, sig):
     """Chain a-b-c with b a gap and a, c present: the a-c distance replaces b-c's gap term.
 
-    Without it a lone end point would rather take the middle label (one fitted
-    term and one gap) than its own (two gap terms): a toe taken for its ankle.
+    ``a``, ``b``, ``c`` are point indices (arrays or scalars) into the frame's
+    distance matrix ``Dm``.  Without this term a lone end point would rather
+    take the middle label (one fitted term and one gap) than its own (two gap
+    terms): a toe taken for its ankle.
     """
-    A, B, Cp = np.broadcast_arrays(A, B, Cp)
-    on = np.isnan(B[..., 0]) & ~np.isnan(A[..., 0]) & ~np.isnan(Cp[..., 0])
-    return np.where(on, _z2(_d(A, Cp), tmpl_ac, sig) - GAP_TERM, 0.0)
+    on = gap[b] & ~gap[a] & ~gap[c]
+    return np.where(on, _z2(Dm[a, c], tmpl_ac, sig) - GAP_TERM, 0.0)
 
 
+@functools.lru_cache(maxsize=None)
 def _tdist(a: str, b: str) -> float:
     return float(np.linalg.norm(TEMPLATE_XYZ[MI[a]] - TEMPLATE_XYZ[MI[b]]))
 
@@ -277,9 +279,8 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int
             c += _z2(Dm[i2, rs], tmpl[("RSHO", "RELB")], sig)
             c += _z2(Dm[i3, i2], tmpl[("RELB", "RWRI")], sig)
             if n_gap:  # the shoulder-wrist distance depends on the elbow angle: loose
-                Pp = X[idx]  # (n, 4, 3)
-                c += _skip(X[ls], Pp[:, 0], Pp[:, 1], scale * _tdist("LSHO", "LWRI"), 3 * sig)
-                c += _skip(X[rs], Pp[:, 2], Pp[:, 3], scale * _tdist("RSHO", "RWRI"), 3 * sig)
+                c += _skip(Dm, gap, ls, i0, i1, scale * _tdist("LSHO", "LWRI"), 3 * sig)
+                c += _skip(Dm, gap, rs, i2, i3, scale * _tdist("RSHO", "RWRI"), 3 * sig)
             c += 4.0 * ((latv[i0] < 0).astype(float) + (latv[i2] > 0))
             c += 1.0 * ((latv[i1] < 0).astype(float) + (latv[i3] > 0))
             if start_pose == "standing":
@@ -307,9 +308,8 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int
                 cl += _z2(Dm[q0, q2], tmpl[("LHIP", "LKNE")], sig)
                 cl += _z2(Dm[q1, q3], tmpl[("RHIP", "RKNE")], sig)
                 if n_gap:
-                    Q = X[qi]
-                    cl += _skip(X[ls], Q[:, 0], Q[:, 2], scale * _tdist("LSHO", "LKNE"), 2 * sig)
-                    cl += _skip(X[rs], Q[:, 1], Q[:, 3], scale * _tdist("RSHO", "RKNE"), 2 * sig)
+                    cl += _skip(Dm, gap, ls, q0, q2, scale * _tdist("LSHO", "LKNE"), 2 * sig)
+                    cl += _skip(Dm, gap, rs, q1, q3, scale * _tdist("RSHO", "RKNE"), 2 * sig)
                 cl += 4.0 * ((Z[q2] > Z[q0]).astype(float) + (Z[q3] > Z[q1]))
                 cl += 4.0 * ((latv[q0] < 0).astype(float) + (latv[q1] > 0))
                 cl += 1.0 * (latv[q2] < latv[q3])
@@ -331,10 +331,11 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int
                         cf += 4.0 * (an[:, 2] > kn[2])
                         cf += 16.0 * (((to - an) @ fwd_t) < 0)  # toes in front of the ankle
                         if n_gap:
-                            hp = X[hk[s_]]
-                            cf += _skip(hp, kn, an, scale * _tdist(sd + "HIP", sd + "ANK"),
-                                        2 * sig)
-                            cf += _skip(kn, an, to, scale * _tdist(sd + "KNE", sd + "TOE"), sig)
+                            fi = rest4[fp]
+                            cf += _skip(Dm, gap, hk[s_], hk[2 + s_], fi[:, s_],
+                                        scale * _tdist(sd + "HIP", sd + "ANK"), 2 * sig)
+                            cf += _skip(Dm, gap, hk[2 + s_], fi[:, s_], fi[:, 2 + s_],
+                                        scale * _tdist(sd + "KNE", sd + "TOE"), sig)
                     latf = (Fq - torso) @ left
                     cf += 1.0 * ((latf[:, 0] < latf[:, 1]).astype(float) + (latf[:, 2] < latf[:, 3]))
                     if n_gap:  # the pair order is undefined with a gap: each foot on its side
