@@ -417,8 +417,8 @@ class Labeller:
         self._pending = None  # (frame, {thread: label}) of a labelling with gaps to confirm
         self._last_try_full = None
 
-    def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray, confirmed: bool = False
-                 ) -> bool:
+    def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray, confirmed: bool = False,
+                 result: tuple | None = None) -> bool:
         """Initial labelling from the anatomy of frame t (18 points, or fewer: see below).
 
         A frame with all markers is labelled at once.  A frame missing up to
@@ -430,7 +430,10 @@ class Labeller:
         later frames): accept a labelling with gaps at once.
         """
         r = self.rules
-        lab, cost = anatomy_labels(xyz, self.start_pose, r.init_missing)
+        # ``result``: the (labels, cost) of anatomy_labels already computed for this frame (the
+        # live node runs the search in a worker process)
+        lab, cost = result if result is not None else anatomy_labels(xyz, self.start_pose,
+                                                                     r.init_missing)
         if not cost < r.init_max_cost:
             self._pending = None
             return False
