@@ -142,11 +142,31 @@ class LiveFrame:
     n_cameras: int
 
 
-def _anatomy_job(xyz: np.ndarray, start_pose: str) -> tuple[np.ndarray, float]:
+def _anatomy_job(xyz: np.ndarray, start_pose: str, max_missing: int = 0
+                 ) -> tuple[np.ndarray, float]:
     """The initial-labelling search (:func:`~reconstruct_node.label.anatomy_labels`), in a worker."""
     from .label import anatomy_labels
 
-    return anatomy_labels(xyz, start_pose)
+    return anatomy_labels(xyz, start_pose, max_missing)
+
+
+class _DeferredLabeller(Labeller):
+    """A :class:`Labeller` whose anatomical search runs in the owner's worker process.
+
+    ``Labeller.step`` keeps deciding when to try (its throttling, full frames and frames
+    with gaps); a try only submits the search and fails for now.  The owner applies the
+    answer later through ``Labeller.try_init(..., result=...)`` — the same logic.
+    """
+
+    def __init__(self, owner, *args, **kw):
+        super().__init__(*args, **kw)
+        self._owner = owner
+
+    def try_init(self, t, tids, xyz, confirmed=False, result=None) -> bool:
+        if result is not None:
+            return super().try_init(t, tids, xyz, confirmed, result)
+        self._owner._submit(t, tids, xyz, confirmed)
+        return False
 
 
 def _worker_init() -> None:
@@ -179,15 +199,15 @@ class LiveReconstructor:
         self.trackers = [SegmentTracker(seg_rules, self._sid) for _ in self.cameras]
         self.table = SegmentTable()
         self.grouper = Grouper(self.cameras, match_rules, self.table)
-        self.labeller = Labeller(label_rules, start_pose=start_pose)
+        self.labeller = (_DeferredLabeller(self, label_rules, start_pose=start_pose) if async_init
+                         else Labeller(label_rules, start_pose=start_pose))
         self.interpolate = interpolate
         self.keep_frames = keep_frames
         self.t = -1
         self.start_pose = start_pose
         self._pool = None
-        self._job = None  # (frame, tids, future) of the running initial-labelling search
+        self._job = None  # (frame, tids, xyz, confirmed, future) of the running search
         self._merged_since: dict[int, int] = {}  # gone -> keep, while a job runs
-        self._last_submit: int | None = None
         self._poor = 0  # frames in a row with most points unlabelled (async_init recovery)
         if async_init:
             import multiprocessing as mp
@@ -227,59 +247,54 @@ class LiveReconstructor:
             self.labeller.state.events.append({"frame": int(t), "event": "initial_again",
                                                "labelled": int((lab >= 0).sum()), "points": P})
             self.labeller._swap_run[:] = 0
-            self._last_submit = None
+            self.labeller._last_try = self.labeller._last_try_full = None
+            self.labeller._pending = None
             self._poor = 0
 
-    def _async_label(self, t: int, tids: np.ndarray, xyz: np.ndarray,
-                     merged: list) -> np.ndarray:
-        """Labels of frame t before the initial labelling exists (async_init)."""
-        st = self.labeller.state
-        rules = self.labeller.rules
+    def _submit(self, t: int, tids, xyz, confirmed: bool) -> None:
+        """Start the anatomical search of frame t in the worker (one at a time)."""
+        if self._job is not None:
+            return
+        self._merged_since.clear()
+        fut = self._pool.submit(_anatomy_job, np.array(xyz, copy=True), self.start_pose,
+                                int(self.labeller.rules.init_missing))
+        self._job = (int(t), np.array(tids, copy=True), np.array(xyz, copy=True),
+                     bool(confirmed), fut)
+
+    def _apply_answer(self, t: int, merged: list) -> None:
+        """Apply a finished search to the threads of its frame (followed through merges)."""
         for keep, gone in merged:
             self._merged_since[gone] = keep
-        if self._job is not None and self._job[2].done():
-            t0, tids0, fut = self._job
-            self._job = None
-            try:
-                lab0, cost = fut.result()
-            except Exception as e:  # a failed search is a failed attempt, never fatal
-                lab0, cost = None, float("inf")
-                st.events.append({"frame": int(t0), "event": "initial_failed",
-                                  "error": str(e)[:200]})
-            if lab0 is not None and cost < rules.init_max_cost:
-                alive = self.grouper.members
-                now = {}
-                for p in np.flatnonzero(lab0 >= 0):
-                    u = int(tids0[p])
-                    while u in self._merged_since:
-                        u = self._merged_since[u]
-                    if u in alive:
-                        now[u] = int(lab0[p])
-                if len(set(now.values())) == int((lab0 >= 0).sum()):
-                    st.label_of.update(now)
-                    st.initialized = True
-                    st.events.append({"frame": int(t0), "event": "initial", "cost": float(cost),
-                                      "applied_frame": int(t)})
-                else:
-                    # some labelled threads ended (or merged) before the answer came: the
-                    # labeller would start with missing labels and no statistics; try again
-                    # on the next frame that qualifies (the search itself did not fail)
-                    st.events.append({"frame": int(t0), "event": "initial_stale",
-                                      "alive": len(now), "applied_frame": int(t)})
-                    self._last_submit = None
-            self._merged_since.clear()
-        if st.initialized:
-            return self.labeller.step(t, tids, xyz)
-        P = len(tids)
-        due = self._last_submit is None or t - self._last_submit >= rules.init_every \
-            or t < self._last_submit
-        if self._job is None and due and len(MARKERS) <= P <= len(MARKERS) + 2:
-            self._last_submit = t
-            self._merged_since.clear()
-            self._job = (t, np.array(tids, copy=True),
-                         self._pool.submit(_anatomy_job, np.array(xyz, copy=True),
-                                           self.start_pose))
-        return np.full(P, -1)
+        if self._job is None or not self._job[4].done():
+            return
+        t0, tids0, xyz0, confirmed, fut = self._job
+        self._job = None
+        st = self.labeller.state
+        try:
+            res = fut.result()
+        except Exception as e:  # a failed search is a failed attempt, never fatal
+            st.events.append({"frame": t0, "event": "initial_failed", "error": str(e)[:200]})
+            return
+        tids = []
+        for u in tids0.tolist():
+            while u in self._merged_since:
+                u = self._merged_since[u]
+            tids.append(u)
+        self._merged_since.clear()
+        if not self.labeller.try_init(t0, np.array(tids, np.int64), xyz0, confirmed, res):
+            return
+        alive = self.grouper.members
+        if any(u not in alive for u in st.label_of):
+            # some labelled threads ended before the answer came: the labeller would start
+            # with missing labels and no statistics; try again on the next qualifying frame
+            n = sum(1 for u in st.label_of if u in alive)
+            st.label_of.clear()
+            st.initialized = False
+            self.labeller._last_try = self.labeller._last_try_full = None
+            st.events.append({"frame": t0, "event": "initial_stale", "alive": n,
+                              "applied_frame": int(t)})
+            return
+        st.events[-1]["applied_frame"] = int(t)
 
     def step(self, frame: int, uv_by_cam: dict, dt_frames=None, t_ns: int = 0) -> LiveFrame:
         """Reconstruct one studio frame.
@@ -318,9 +333,8 @@ class LiveReconstructor:
             else:
                 st.label_of.pop(gone, None)
         if self._pool is not None and not st.initialized:
-            lab = self._async_label(t, fr.tids, fr.xyz_m, fr.merged)
-        else:
-            lab = self.labeller.step(t, fr.tids, fr.xyz_m)
+            self._apply_answer(t, fr.merged)
+        lab = self.labeller.step(t, fr.tids, fr.xyz_m)
         if self._pool is not None:
             self._watch_labels(t, lab)
         M = len(MARKERS)

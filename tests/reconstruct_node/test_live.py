@@ -152,7 +152,7 @@ def test_async_initial_labelling_matches_inline():
             uv = {c.id: fr[i] for i, c in enumerate(cams)}
             a = inline.step(k, uv)
             if worker._job is not None:  # deterministic test: wait for the worker's answer
-                while not worker._job[2].done() and time.monotonic() < t_end:
+                while not worker._job[4].done() and time.monotonic() < t_end:
                     time.sleep(0.01)
             b = worker.step(k, uv)
             if first is None and np.isfinite(b.xyz_m[:, 0]).any():
@@ -184,14 +184,18 @@ def test_async_initial_labelling_of_ended_threads_is_retried():
     try:
         fut = Future()
         fut.set_result((np.arange(18), 1.0))  # a confident labelling...
-        rec._job = (0, np.arange(10_000, 10_018), fut)  # ...of threads that no longer exist
-        rec._last_submit = 0
-        uv = {c.id: frames[0][i] for i, c in enumerate(cams)}
-        rec.step(0, uv)
+        # ...of threads that no longer exist
+        rec._job = (0, np.arange(10_000, 10_018), np.zeros((18, 3)), False, fut)
+        rec.labeller._last_try_full = 0
+        uv = {c.id: frames[1][i] for i, c in enumerate(cams)}
+        rec.step(1, uv)
         st = rec.labeller.state
-        assert not st.initialized and not st.label_of
-        assert [e["event"] for e in st.events] == ["initial_stale"]
-        assert rec._last_submit is None or rec._job is not None  # retried, not in 30 frames
+        assert not st.label_of
+        ev = [e["event"] for e in st.events]
+        assert ev[0] == "initial" and ev[1] == "initial_stale"
+        # retried on the next qualifying frame, not init_every frames later
+        assert rec._job is not None or (rec.labeller._last_try_full is None
+                                        and rec.labeller._last_try is None)
     finally:
         rec.close()
 
@@ -210,7 +214,7 @@ def test_live_labelling_starts_again_when_most_labels_are_lost():
         wiped = None
         for k, fr in enumerate(frames):
             if rec._job is not None:
-                while not rec._job[2].done() and time.monotonic() < t_end:
+                while not rec._job[4].done() and time.monotonic() < t_end:
                     time.sleep(0.01)
             if wiped is None and k >= 30 and rec.labeller.state.initialized:
                 wiped = k  # every label lost at once, statistics too few to place them again
