@@ -228,14 +228,22 @@ def _wait_status(endpoint: str, node: str, timeout_s: float) -> bool:
     return False
 
 
-def _collect_status(endpoints: list[str], seconds: float) -> dict[str, dict]:
-    """Listen to every status/ stream for ``seconds``; the last message of each node."""
+def _collect_status(endpoints: list[str], seconds: float, expect: tuple[str, ...] = (),
+                    run_s: float = 0.0, grace_s: float = 0.0) -> dict[str, dict]:
+    """Listen to every status/ stream for ``seconds``; the last message of each node.
+
+    A node of ``expect`` first heard late (a loaded machine starts ten processes slowly; the
+    simulated scene then begins where its clock is) still gets ``run_s`` of listening after it
+    is heard, up to ``grace_s`` beyond ``seconds``.
+    """
     from .messages import MessageError, decode
     from .transport import Subscriber
 
     last: dict[str, dict] = {}
     history: dict[str, list] = {}
-    end = time.monotonic() + seconds
+    t0 = time.monotonic()
+    end = t0 + seconds
+    missing = set(expect)
     with Subscriber(endpoints, ["status/"]) as sub:
         while time.monotonic() < end:
             try:
@@ -251,6 +259,13 @@ def _collect_status(endpoints: list[str], seconds: float) -> dict[str, dict]:
                 continue
             last[m["src"]] = m
             history.setdefault(m["src"], []).append((m["t_ns"], m["rate_hz"]))
+            if m["src"] in missing:
+                missing.discard(m["src"])
+                if not missing:  # every expected node is up: it gets run_s from now on
+                    end = min(max(end, time.monotonic() + run_s), t0 + seconds + grace_s)
+                    if end > t0 + seconds:
+                        log.info("nodes started late: listening %.1f s longer",
+                                 end - t0 - seconds)
     out = {}
     for src, m in last.items():
         out[src] = {k: m[k] for k in ("role", "state", "rate_hz", "latency_p50_ms",
@@ -385,7 +400,9 @@ def run(args) -> dict:
             st["live_seconds"] = args.seconds
             st["epoch_ns"] = epoch_ns
             listen_s = (epoch_ns - time.time_ns()) * 1e-9 + args.seconds + 1.0
-            nodes = _collect_status(endpoints, listen_s)
+            expect = tuple(f"capture-cam{i + 1}" for i in range(N_CAMERAS)) + ("reconstruct",)
+            nodes = _collect_status(endpoints, listen_s, expect=expect,
+                                    run_s=args.seconds + 2.0, grace_s=60.0)
             report["nodes"] = nodes
             st["died_early"] = procs.dead()
     finally:
