@@ -169,7 +169,19 @@ class _DeferredLabeller(Labeller):
         return False
 
 
+def _orphan_watch(parent: int) -> None:
+    """In the labelling worker: exit when the node that started it is gone (a SIGKILLed node
+    must not leave a worker behind; systemd's cgroup would reap it, a shell would not)."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(0)
+
+
 def _worker_init() -> None:
+    import threading
+
+    threading.Thread(target=_orphan_watch, args=(os.getppid(),), name="orphan-watch",
+                     daemon=True).start()
     try:
         # the worker must not take the CPU from the frame loop, nor starve behind the capture
         # nodes (its answer must come while the threads it labels live): niceness 2

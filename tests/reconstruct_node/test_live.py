@@ -348,3 +348,36 @@ def test_node_drains_a_backlog_instead_of_accumulating_latency():
         got = node.step(t_ns)
         assert len(got) <= 1
     assert node.skipped == 7 and node.lost == 0
+
+
+def test_labelling_worker_exits_when_the_node_is_killed():
+    """A SIGKILLed node (no chance to shut its pool down) leaves no labelling worker behind."""
+    import signal
+
+    code = ("import sys; from common.sim.rig import default_rig; "
+            "from reconstruct_node.live import LiveReconstructor; "
+            "r = LiveReconstructor(default_rig(4, layout='ring').cameras, async_init=True); "
+            "print(*r._pool._processes, flush=True); import time; time.sleep(120)")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        line = p.stdout.readline()  # the worker is up once its pid is printed
+        pids = [int(x) for x in line.split()]
+        assert len(pids) == 1
+        os.kill(pids[0], 0)  # alive
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pids[0], 0)
+        except ProcessLookupError:
+            break
+        try:  # reap it if it became our child (it does not; it is re-parented to init)
+            os.waitpid(pids[0], os.WNOHANG)
+        except ChildProcessError:
+            pass
+        time.sleep(0.2)
+    else:
+        os.kill(pids[0], signal.SIGKILL)
+        pytest.fail("the labelling worker outlived its node")
