@@ -364,6 +364,17 @@ def run(args) -> dict:
 
 
     # 3. live: nodes as processes --------------------------------------------
+    # the reconstruct node's kernels compile here, once, into the numba cache the node then
+    # loads: on a fresh install the compile (tens of seconds on 2 busy cores) would otherwise
+    # fall inside the short live window
+    try:
+        from reconstruct_node._kernels import warm_up
+
+        t_w = time.monotonic()
+        warm_up()
+        log.info("reconstruct kernels ready in %.1f s", time.monotonic() - t_w)
+    except Exception as e:  # the node compiles them itself then
+        log.warning("reconstruct kernels not precompiled: %s", e)
     names = [f"cam{i + 1}" for i in range(N_CAMERAS)] + [ARM_CAMERA, "reconstruct", "tracker",
                                                           "tracker_control", "synth",
                                                           "synth_command", "recorder"]

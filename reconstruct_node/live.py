@@ -235,7 +235,16 @@ class LiveReconstructor:
     def close(self) -> None:
         """Stop the initial-labelling worker (async_init)."""
         if self._pool is not None:
+            # the worker is stopped, not waited for: a node must exit at once on SIGINT/SIGTERM
+            # even while a search (or the worker's own start-up) is running
+            procs = list(getattr(self._pool, "_processes", {}).values())
             self._pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                p.join(2.0)
+                if p.is_alive():
+                    p.kill()
             self._pool = None
 
     def _watch_labels(self, t: int, lab: np.ndarray) -> None:

@@ -381,3 +381,22 @@ def test_labelling_worker_exits_when_the_node_is_killed():
     else:
         os.kill(pids[0], signal.SIGKILL)
         pytest.fail("the labelling worker outlived its node")
+
+
+def test_close_stops_a_busy_labelling_worker():
+    """A node closing while its worker searches exits at once (the interpreter would otherwise
+    wait for the search at exit, and a supervisor's SIGINT would end in SIGKILL)."""
+    code = ("import time; from common.sim.rig import default_rig; "
+            "from reconstruct_node.live import LiveReconstructor; "
+            "r = LiveReconstructor(default_rig(4, layout='ring').cameras, async_init=True); "
+            "pid, = r._pool._processes; r._pool.submit(time.sleep, 120); time.sleep(0.5); "
+            "t = time.monotonic(); r.close(); print(pid, time.monotonic() - t, flush=True)")
+    t0 = time.monotonic()
+    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                        timeout=100)
+    assert cp.returncode == 0, cp.stderr[-2000:]
+    pid, close_s = cp.stdout.split()
+    assert float(close_s) < 5.0
+    with pytest.raises(ProcessLookupError):
+        os.kill(int(pid), 0)
+    assert time.monotonic() - t0 < 90  # the process exited without waiting for the sleep
