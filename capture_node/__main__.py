@@ -255,6 +255,7 @@ def run(args) -> int:
     import numpy as np
 
     state.detector.detect(np.zeros((h, w), np.uint8))
+    state.detector.restart_background()  # the blank frame is no background estimate
     end = time.monotonic() + args.seconds if args.seconds > 0 else None
     log.info("%s: %s -> %s (%dx%d @ %.0f Hz)", node, s.source, s.publish, w, h, s.fps)
     lat_ns = array("q")  # capture->publish of every published frame

@@ -216,6 +216,15 @@ class Detector:
         if not (self._auto_bg or self._auto_thr):
             self._set_levels()
 
+    def restart_background(self) -> None:
+        """Estimate the automatic background and threshold again on the next frame.
+
+        For a warm-up call on a blank frame (which would otherwise stand as the estimate for
+        ``BACKGROUND_EVERY`` frames: level 0, threshold at its floor, every noise maximum a dot)
+        and for a camera re-opened with another exposure or gain.
+        """
+        self._frames = 0
+
     def set_mask(self, mask) -> None:
         """Replace the region-of-interest mask (None = whole frame)."""
         self._mask, self._use_mask = _prepare_mask(mask, self.width, self.height)

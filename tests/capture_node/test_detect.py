@@ -211,3 +211,24 @@ def test_frame_types_alternate_on_one_detector():
         np.testing.assert_allclose(got, ref, atol=2e-4)
     with pytest.raises(ValueError, match="dtype"):
         d.detect(frames[0].astype(">u2"))
+
+
+def test_warm_up_on_a_blank_frame_does_not_stand_as_the_background():
+    """The node warms the kernels on a blank frame; the automatic threshold must come from the
+    first real frame, not from that blank one (level 0, threshold at its floor: the whole noisy
+    background of a real frame is then above it, and every noise maximum is a candidate that
+    the shape test has to reject, for BACKGROUND_EVERY frames)."""
+    rng = np.random.default_rng(5)
+    img, uv, _ = spots.render((240, 320), 12, rng)
+    warm = Detector(320, 240, max_dots=4096)
+    warm.detect(np.zeros((240, 320), np.uint8))
+    warm.detect(img)  # what a node did before restart_background existed
+    assert warm.background_level == 0.0 and warm.last_rejected > 100
+    warm.restart_background()
+    fresh = Detector(320, 240, max_dots=4096)
+    want = fresh.detect(img)
+    got = warm.detect(img)
+    assert warm.background_level == fresh.background_level > 5.0
+    assert warm.last_rejected == fresh.last_rejected < 5
+    assert len(got) == len(want) == 12
+    np.testing.assert_array_equal(got, want)
