@@ -12,8 +12,8 @@ The per-frame work is :func:`capture_node.pipeline.step`; this module is the pol
 The loop keeps the time from a frame's capture (its ``t_ns``) to the end of its ``zmq`` send
 short: housekeeping (status, garbage collection) runs after the send, the collector does not
 scan the start-up objects (``gc.freeze``), sleeps to a paced frame's due time have a 1 us timer
-slack, and the node asks for a short scheduler slice (``--sched-slice-us``) or, with the
-privilege, SCHED_FIFO (``--realtime``).  ``--latency-log`` keeps every frame's capture->publish
+slack, and the node can ask for a short scheduler slice (``--sched-slice-us``, off by
+default) or, with the privilege, SCHED_FIFO (``--realtime``).  ``--latency-log`` keeps every frame's capture->publish
 time (the soak, :mod:`capture_node.soak`, reads it).
 """
 from __future__ import annotations
@@ -41,9 +41,9 @@ GC_FULL_EVERY = 100
 #: timer slack of the node (ns): sleeps to a frame's due time end within ~this much of it
 #: (Linux's default is 50 us)
 TIMER_SLACK_NS = 1000
-#: the scheduler slice the node asks for (Linux >= 6.12 EEVDF custom slice, no privilege
-#: needed): a short slice lets a node that wakes for its frame preempt a CPU-bound task sooner
-SCHED_SLICE_US = 100
+#: the scheduler slice the node asks for by default (Linux >= 6.12 EEVDF custom slice, no
+#: privilege needed; 0: the kernel's default). Off: 60 s soaks showed no gain from 100 us.
+SCHED_SLICE_US = 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,10 +79,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", type=int, default=0, metavar="PRIO",
                    help="run the node's threads SCHED_FIFO at priority PRIO (1-99; needs "
                    "CAP_SYS_NICE or an RLIMIT_RTPRIO; 0: off, the default)")
-    p.add_argument("--prewarm-us", type=float, default=0.0, metavar="US",
-                   help="paced sources: US before a frame is due, run the per-frame code on a "
-                   "tiny dummy frame (detector, payload, zmq send on an unconnected socket) so "
-                   "that the real frame finds it in the caches (0: off, the default)")
     p.add_argument("--latency-log", metavar="NPY",
                    help="write every published frame's (t_ns, capture->publish ns) here at exit "
                    "(int64 (N, 2) .npy; the soak reads it)")
@@ -155,9 +151,6 @@ class PacedSource:
         self.k = 0
         self.lost = 0
         self.t0 = None  # the clock starts at the first read (after the kernels are loaded)
-        #: called ``prewarm_ns`` before a frame is due, when the reader is early (see --prewarm-us)
-        self.prewarm = None
-        self.prewarm_ns = 0
         from .sources import Frame
 
         self._Frame = Frame
@@ -188,10 +181,6 @@ class PacedSource:
         self.lost += lost
         due = self.t0 + int(round(self.k * 1e9 / self.fps))
         wait = due - time.time_ns()
-        if self.prewarm is not None and wait > self.prewarm_ns:
-            time.sleep((wait - self.prewarm_ns) * 1e-9)
-            self.prewarm()
-            wait = due - time.time_ns()
         if wait > 0:
             time.sleep(wait * 1e-9)
         f.t_ns = due
@@ -261,10 +250,6 @@ def run(args) -> int:
     lat_ns = array("q")  # capture->publish of every published frame
     t_log = array("q") if args.latency_log else None
     _set_timer_slack(TIMER_SLACK_NS)
-    warm_sock = None
-    if args.prewarm_us > 0 and isinstance(src, PacedSource):
-        warm, warm_sock = _prewarmer(state, s.estimator)
-        src.prewarm, src.prewarm_ns = warm, int(args.prewarm_us * 1000)
     if args.realtime:
         _set_realtime(args.realtime)
     elif args.sched_slice_us > 0:
@@ -323,8 +308,6 @@ def run(args) -> int:
         time.sleep(0.05)
     finally:
         gc.enable()
-        if warm_sock is not None:
-            warm_sock.close(0)
         src.close()
         if trig is not None:
             trig.close()
@@ -342,34 +325,6 @@ def run(args) -> int:
           f"cpu {time.process_time() - cpu0:.2f} s in {time.monotonic() - t_run0:.1f} s",
           file=sys.stderr)
     return 0
-
-
-def _prewarmer(state, estimator):
-    """A callable running the per-frame path on dummy data: a 64x8 detector (the same compiled
-    kernel as the node's), the dots payload packed (not sent) and a send on a PUB socket nobody
-    can connect to (inproc, never subscribed: libzmq drops it).  Returns (callable, socket)."""
-    import numpy as np
-    import zmq
-
-    from common.transport import context
-
-    from .detect import Detector
-
-    det = Detector(64, 8, threshold=20.0, estimator=estimator or "gauss")
-    tiny = np.zeros((8, 64), np.uint8)
-    tiny[3:6, 30:33] = 200
-    det.detect(tiny)
-    sock = context().socket(zmq.PUB)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.bind(f"inproc://capture-prewarm-{os.getpid()}-{id(sock)}")
-    payload = state._packer.pack(state._dots_msg)
-
-    def warm():
-        det.detect(tiny)
-        state._packer.pack(state._dots_msg)
-        sock.send_multipart([b"warm", payload], flags=zmq.NOBLOCK, copy=True)
-
-    return warm, sock
 
 
 def _set_timer_slack(ns: int) -> None:

@@ -464,30 +464,3 @@ def test_node_bad_realtime_priority_exits_2(tmp_path):
                          f"images:{tmp_path}/*.png", "--realtime", "200"],
                         capture_output=True, text=True, timeout=60)
     assert cp.returncode == 2 and "--realtime 200: expected a priority 1-99" in cp.stderr
-
-
-def test_paced_source_prewarm_runs_before_due_and_changes_nothing(tmp_path):
-    from capture_node.__main__ import PacedSource, _prewarmer
-    from capture_node.pipeline import make_state
-
-    _write_images(tmp_path / "img", 3, np.random.default_rng(9))
-    src = PacedSource(open_source(f"images:{tmp_path}/img/*.png", width=160, height=120,
-                                  fps=50, rate_hz=50), 50, loop=True)
-    st = make_state("c1", 160, 120, threshold=20.0, background=8.0)
-    warm, sock = _prewarmer(st, "gauss")
-    calls = []
-    src.prewarm, src.prewarm_ns = (lambda: (calls.append(time.time_ns()), warm())), 5_000_000
-    try:
-        frames = [src.read() for _ in range(6)]
-    finally:
-        sock.close(0)
-    assert [f.index for f in frames] == list(range(6)) and not any(f.dropped for f in frames)
-    assert all(f.t_ns == src.t0 + round(f.index * 1e9 / 50) for f in frames)
-    # frames 1..5 were waited for: warmed ~5 ms before they were due, not earlier
-    assert len(calls) >= 4
-    for c in calls:
-        due = min(f.t_ns for f in frames if f.t_ns > c - 1_000_000)
-        assert c >= due - 6_000_000
-    seq0 = st.seq
-    st, msgs = step(st, frames[0])  # the dummy work left the real state alone
-    assert decode(msgs[0][1], "dots")["seq"] == seq0 == 0
