@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                 hb.error(e)
                 log.exception("frame failed")
             hb.dropped = node.asm.counters["late"] + node.lost + node.skipped
-            if time.monotonic() >= hb._next:  # the extras only when the heartbeat is due
+            if hb.is_due():  # the extras only when the heartbeat is due
                 hb.extra = {"frames": node.seq,
                             "incomplete": node.asm.counters["incomplete"],
                             "late": node.asm.counters["late"], "lost": node.lost,
