@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -356,9 +356,13 @@ def reconstruct_frames(cameras, frames_uv, seg_rules: SegmentRules | None = None
     timing["labelling_s"] = t2 - t1
     if lab is not None and fill is not False:
         refine = match_rules.refine if match_rules is not None else True
-        counters["gaps_filled"] = fill_gaps(cameras, xyz, res, sup, unl, extras,
-                                            fill if isinstance(fill, FillRules) else None,
-                                            refine)
+        if not isinstance(fill, FillRules):
+            # the studio's [reconstruct] attach_m / predict_m hold for the filling too
+            fill = FillRules()
+            if match_rules is not None:
+                fill = replace(fill, attach_m=match_rules.attach_m,
+                               predict_m=match_rules.predict_m or fill.predict_m)
+        counters["gaps_filled"] = fill_gaps(cameras, xyz, res, sup, unl, extras, fill, refine)
         timing["filling_s"] = time.perf_counter() - t2
     timing["total_s"] = time.perf_counter() - t0
     timing["ms_per_frame"] = 1e3 * timing["total_s"] / max(T, 1)
