@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument("--markers", type=int, default=18)
     ap.add_argument("--json", help="write the summary here (and a PNG beside it)")
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
-                    help="extra capture-node argument (repeat; e.g. --node-arg=--sched-slice-us=0)")
+                    help="extra capture-node argument (repeat; e.g. --node-arg=--realtime=10)")
     a = ap.parse_args(argv)
     if a.nodes < 1 or a.fps <= 0 or a.seconds <= 0:
         ap.error("--nodes, --fps and --seconds must be positive")
