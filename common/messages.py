@@ -16,7 +16,9 @@ and the kind's own keys, listed in :data:`SCHEMAS`.  Arrays are maps
 unknown versions, wrong kinds, missing keys, bad types, bad dtypes and
 shapes, inconsistent dimensions, non-finite values where finite ones are
 required and oversize payloads by raising :class:`MessageError`, which the
-caller counts, logs and drops.  Unknown extra keys are ignored.  Decoded
+caller counts, logs and drops.  Unknown extra keys are ignored.  ``dots`` (the
+live hot path) has a fast path that only accepts what the generic checks accept
+and hands everything else to them, so the errors are the same.  Decoded
 arrays are read-only views on the payload bytes (no copy).
 
 Dtypes that SPEC §3 leaves open are pinned here (and in docs/messages.md):
@@ -24,7 +26,10 @@ Dtypes that SPEC §3 leaves open are pinned here (and in docs/messages.md):
 """
 from __future__ import annotations
 
+import math
+import operator
 import re
+import sys
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -269,6 +274,66 @@ def _check(spec: Any, value: Any, key: str, dims: dict[str, int]) -> Any:
     raise AssertionError(spec)  # internal: unknown spec type
 
 
+_F4 = np.dtype("<f4")
+_LITTLE = sys.byteorder == "little"  # memoryview "f" is native order; the payload's is "<"
+_dots_fields = operator.itemgetter(*_COMMON, *SCHEMAS["dots"])
+_good_cams: dict[str, bool] = {}  # camera ids already matched against CAMERA_ID_RE
+
+
+def _valid_dots(msg: dict) -> dict | None:
+    """The fast path of :func:`validate` for a ``dots`` map (the live node's hot path).
+
+    Tests only sufficient conditions of the schema: every one it checks is the same as, or
+    stricter than, the generic check (exact types, a ``bytes`` buffer, the common shapes), so
+    whatever it accepts :func:`validate` accepts with the same result.  Anything else —
+    including every invalid message — returns None and goes through the generic path, which
+    raises the usual error.  Same output: the map of the schema keys in schema order, the
+    ``dots`` array a read-only ``(N, 3)`` ``<f4`` view on the payload.
+    """
+    try:
+        v, _, src, seq, t_ns, cam, frame, width, height, arr, dropped, trigger = _dots_fields(msg)
+    except KeyError:
+        return None
+    if (v != SCHEMA_VERSION or type(v) is not int or type(src) is not str or len(src) > MAX_STR
+            or type(seq) is not int or not 0 <= seq <= UINT64_MAX
+            or type(t_ns) is not int or not 0 <= t_ns <= 2**63 - 1
+            or type(cam) is not str or type(frame) is not int or not -(2**63) <= frame < 2**63
+            or type(width) is not int or not 1 <= width <= 65535
+            or type(height) is not int or not 1 <= height <= 65535
+            or type(dropped) is not int or not 0 <= dropped < 2**63
+            or type(trigger) is not int or not -1 <= trigger < 2**63
+            or type(arr) is not dict):
+        return None
+    if cam not in _good_cams:
+        if len(cam) > MAX_STR or not CAMERA_ID_RE.match(cam):
+            return None
+        if len(_good_cams) < 1024:
+            _good_cams[cam] = True
+    try:
+        dtype, shape, data = arr["dtype"], arr["shape"], arr["data"]
+    except KeyError:
+        return None
+    if (dtype != "<f4" or type(dtype) is not str or type(shape) is not list or len(shape) != 2
+            or type(data) is not bytes):
+        return None
+    n, three = shape
+    if (type(n) is not int or type(three) is not int or three != 3 or not 0 <= n <= MAX_DOTS
+            or len(data) != 12 * n):
+        return None
+    # the sum in doubles (no float32 value can overflow it) is finite iff every value is (NaN
+    # and inf propagate); a non-finite one takes the generic path, which names the error.  A
+    # few dots: summed in Python (~2x cheaper than numpy's reduction for these sizes)
+    if n:
+        total = (sum(memoryview(data).cast("f")) if n <= 32 and _LITTLE
+                 else np.add.reduce(np.frombuffer(data, dtype=_F4), dtype=np.float64))
+        if not math.isfinite(total):
+            return None
+    a = np.frombuffer(data, dtype=_F4).reshape(n, 3)
+    return {"v": v, "kind": "dots", "src": src, "seq": seq, "t_ns": t_ns, "cam": cam,
+            "frame": frame, "width": width, "height": height, "dots": a, "dropped": dropped,
+            "trigger": trigger}
+
+
 def validate(msg: Any, expect_kind: str | tuple[str, ...] | None = None) -> dict:
     """Check an unpacked map against its schema; return it with arrays decoded.
 
@@ -285,6 +350,12 @@ def validate(msg: Any, expect_kind: str | tuple[str, ...] | None = None) -> dict
         raise MessageError("version", f"schema version {msg['v']!r}, this node reads "
                            f"{SCHEMA_VERSION}", "v")
     kind = msg.get("kind")
+    if kind == "dots" and type(msg) is dict and (expect_kind is None or expect_kind == "dots"
+                                                 or (type(expect_kind) is tuple
+                                                     and "dots" in expect_kind)):
+        out = _valid_dots(msg)
+        if out is not None:
+            return out
     if not isinstance(kind, str) or kind not in SCHEMAS:
         raise MessageError("kind", f"unknown kind {str(kind)[:80]!r}", "kind")
     if expect_kind is not None:

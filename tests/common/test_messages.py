@@ -288,3 +288,131 @@ def test_docs_list_every_kind_and_field():
             if isinstance(spec, M.Arr):
                 row = next(ln for ln in section.splitlines() if ln.startswith(f"| `{key}` |"))
                 assert f"`{spec.dtype}`" in row, (kind, key)
+
+
+def _outcome(payload, expect_kind):
+    """What decode gives: ('ok', map) or ('error', reason, field, text)."""
+    try:
+        return ("ok", decode(payload, expect_kind))
+    except MessageError as e:
+        return ("error", e.reason, e.field, str(e))
+
+
+def _same_outcome(a, b):
+    if a[0] != b[0] or a[0] == "error":
+        return a == b
+    x, y = a[1], b[1]
+    if list(x) != list(y):
+        return False
+    for k in x:
+        if isinstance(x[k], np.ndarray):
+            if not (isinstance(y[k], np.ndarray) and x[k].dtype == y[k].dtype
+                    and x[k].shape == y[k].shape and x[k].flags.writeable == y[k].flags.writeable
+                    and np.array_equal(x[k], y[k], equal_nan=True)):
+                return False
+        elif type(x[k]) is not type(y[k]) or x[k] != y[k]:
+            return False
+    return True
+
+
+def _dots_variants(rng):
+    """Valid and broken dots maps: every field with wrong types and edge values, arrays
+    with bad values at random places, odd shapes and buffers."""
+    def base(n=7, scale=400.0):
+        f = valid_fields("dots")
+        f["dots"] = rng.uniform(0, scale, (n, 3)).astype("f4")
+        return build("dots", "capture-cam1", 7, T_NS, **f)
+
+    yield base()
+    for n in (0, 1, 32, 33, 200, M.MAX_DOTS, M.MAX_DOTS + 1):
+        yield base(n)
+    yield base(40, 3e38)  # float32 sum overflows: still valid
+    yield base(8, 3e38)
+    for key, values in {
+            "v": [0, 2, "1", 1.0, True, None], "kind": ["dot", None, 3],
+            "src": ["", "s" * M.MAX_STR, "s" * (M.MAX_STR + 1), 3, b"x", None],
+            "seq": [-1, 0, M.UINT64_MAX, -(2**63), 1.0, True, "1"],
+            "t_ns": [-1, 0, 2**63 - 1, 2**63, 1.5, False],
+            "cam": ["cam2", "a-b_C9", "", "cam 1", "cam/1", "cam1\n", "c" * (M.MAX_STR + 1),
+                    "é", 1, None],
+            "frame": [-(2**63), 2**63 - 1, 2**63, M.UINT64_MAX, 0.0, True],
+            "width": [0, 1, 65535, 65536, -3, 640.0], "height": [0, 65535, 65536, "480"],
+            "dropped": [-1, 0, 2**63 - 1, 2**63, None], "trigger": [-2, -1, 0, 2**63, 1.0],
+            "dots": [None, [], {}, b"x", 3]}.items():
+        for value in values:
+            m = base()
+            m[key] = value
+            yield m
+            m = base()
+            del m[key]
+            yield m
+    for akey, values in {"dtype": ["<f8", ">f4", "f4", "float32", 4, None, b"<f4"],
+                         "shape": [[7], [7, 3, 1], [7, 2], [7, 4], [-7, 3], [7.0, 3], [7, 3.0],
+                                   [True, 3], (7, 3), "7,3", None, [10**9, 3], [6, 3], [8, 3]],
+                         "data": [None, "x" * 84, bytearray(84), b"\0" * 83, b"\0" * 85]}.items():
+        for value in values:
+            m = base()
+            m["dots"] = dict(m["dots"])
+            m["dots"][akey] = value
+            yield m
+            m = base()
+            m["dots"] = dict(m["dots"])
+            del m["dots"][akey]
+            yield m
+    for n in (1, 7, 32, 33, 300):
+        for bad in (np.nan, np.inf, -np.inf):
+            m = base(n)
+            a = np.frombuffer(m["dots"]["data"], "<f4").copy()
+            a[rng.integers(0, a.size)] = bad
+            m["dots"]["data"] = a.tobytes()
+            yield m
+    m = base()
+    m["future_key"] = [1, 2]
+    yield m
+
+
+@pytest.mark.parametrize("expect_kind", [None, "dots", ("markers", "dots"), ("markers",),
+                                         "markers", ["dots"]])
+def test_dots_fast_path_gives_what_the_generic_path_gives(monkeypatch, expect_kind):
+    """The validated fast path for ``dots`` (live hot path) against the generic validation:
+    the same map (same arrays, read-only) or the same error, for valid and broken messages."""
+    rng = np.random.default_rng(3)
+    payloads = [encode_map(m) for m in _dots_variants(rng)]
+    real = M._valid_dots
+    taken = []
+
+    def counting(msg):
+        out = real(msg)
+        taken.append(out is not None)
+        return out
+
+    monkeypatch.setattr(M, "_valid_dots", counting)
+    fast = [_outcome(p, expect_kind) for p in payloads]
+    monkeypatch.setattr(M, "_valid_dots", lambda msg: None)  # generic path only
+    generic = [_outcome(p, expect_kind) for p in payloads]
+    bad = [i for i, (a, b) in enumerate(zip(fast, generic)) if not _same_outcome(a, b)]
+    assert not bad, [(fast[i], generic[i]) for i in bad[:3]]
+    n_ok = sum(o[0] == "ok" for o in generic)
+    assert n_ok >= (20 if expect_kind in (None, "dots", ("markers", "dots"), ["dots"]) else 0)
+    assert sum(o[0] == "error" for o in generic) >= 40
+    if expect_kind in (None, "dots", ("markers", "dots")):
+        # the fast path answered for nearly every valid one (not the float32-overflow ones)
+        assert sum(taken) >= n_ok - 2
+
+
+def test_dots_fast_path_on_random_mutations(monkeypatch):
+    """Random byte flips of valid dots payloads: fast and generic paths agree."""
+    rng = np.random.default_rng(11)
+    payloads = []
+    for i in range(3000):
+        f = valid_fields("dots")
+        f["dots"] = rng.uniform(-1e3, 1e3, (int(rng.integers(0, 40)), 3)).astype("f4")
+        b = bytearray(encode("dots", "capture-cam1", i, T_NS + i, **f))
+        for _ in range(int(rng.integers(0, 3))):
+            b[int(rng.integers(0, len(b)))] ^= int(rng.integers(1, 256))
+        payloads.append(bytes(b))
+    fast = [_outcome(p, "dots") for p in payloads]
+    monkeypatch.setattr(M, "_valid_dots", lambda msg: None)
+    generic = [_outcome(p, "dots") for p in payloads]
+    assert all(_same_outcome(a, b) for a, b in zip(fast, generic))
+    assert 500 < sum(o[0] == "ok" for o in generic) < 2900
