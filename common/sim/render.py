@@ -29,7 +29,14 @@ Image model (8-bit gray, one electron per DN)
   elongated reflections — with a slight flicker.
 
 Only patches around the spots are computed; the rest of the frame is the noise
-window, so a frame costs a copy of the noise plus ~0.01 ms per spot.
+window (a 640x480 frame of the walk: ~0.15 ms, the numpy twins ~1.2 ms).  Two numba kernels do the per-frame work: :func:`visible_kernel` (the
+occlusion test of :func:`~common.sim.occlusion.visible_from`, its numpy twin)
+and :func:`draw_kernel` (the pixel-integrated spots, their shot noise, rounding
+and saturation written straight into the uint8 frame; its numpy twin is
+``Renderer(..., impl="numpy")``).  Both take the same random draws in the same
+order as their twins, so the frames are the same (up to the last bit of
+``math.erf`` against ``scipy.special.erf``: at most 1 DN at a pixel whose value
+falls on a rounding boundary; tested).
 """
 from __future__ import annotations
 
@@ -37,6 +44,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.special import erf
 
 from ..camera import Camera
@@ -55,6 +63,213 @@ MAX_SUBSPOTS = 12
 
 # visibility codes in RenderInfo.state
 VISIBLE, OUTSIDE, OCCLUDED, ABSENT = 0, 1, 2, 3
+IMPLS = ("numba", "numpy")
+_NO_STREAK = np.zeros((0, 2))
+_NO_CAPS = np.zeros((0, 3))
+_NO_RADII = np.zeros(0)
+
+
+# -- numba kernels (numpy twins: occlusion.visible_from, Renderer._draw_numpy) -----------------
+@njit(cache=True)
+def _clip01(x):
+    return 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+
+
+@njit(cache=True)
+def _hidden(center, px, py, pz, cap_a, cap_b, cap_r, margin):
+    """The bulb at (px, py, pz) (finite) is hidden from ``center`` by a capsule: the test of
+    :func:`common.sim.occlusion.visible_from` for one bulb, in the same operations and order.
+    Capsules with a non-finite end or radius hide nothing (NaN distances in the twin)."""
+    eps = 1e-18
+    for k in range(cap_r.shape[0]):
+        ax, ay, az = cap_a[k, 0], cap_a[k, 1], cap_a[k, 2]
+        bx, by, bz = cap_b[k, 0], cap_b[k, 1], cap_b[k, 2]
+        r = cap_r[k] + margin
+        if not (np.isfinite(ax) and np.isfinite(ay) and np.isfinite(az)
+                and np.isfinite(bx) and np.isfinite(by) and np.isfinite(bz)
+                and np.isfinite(r)):
+            continue
+        # bulb inside the capsule (point_segment_distance < r): this capsule is ignored
+        abx, aby, abz = bx - ax, by - ay, bz - az
+        L2 = abx * abx + aby * aby + abz * abz
+        if L2 > 1e-18:
+            t = _clip01(((px - ax) * abx + (py - ay) * aby + (pz - az) * abz) / L2)
+        else:
+            t = 0.0
+        dx = px - (ax + t * abx)
+        dy = py - (ay + t * aby)
+        dz = pz - (az + t * abz)
+        if math.sqrt(dx * dx + dy * dy + dz * dz) < r:
+            continue
+        # segment camera -> bulb against the axis (occlusion.segment_distance)
+        d1x, d1y, d1z = px - center[0], py - center[1], pz - center[2]
+        rx, ry, rz = center[0] - ax, center[1] - ay, center[2] - az
+        a = d1x * d1x + d1y * d1y + d1z * d1z
+        e = abx * abx + aby * aby + abz * abz
+        f = abx * rx + aby * ry + abz * rz
+        c = d1x * rx + d1y * ry + d1z * rz
+        b = d1x * abx + d1y * aby + d1z * abz
+        a_ok = a > eps
+        e_ok = e > eps
+        denom = a * e - b * b
+        s = (b * f - c * e) / denom if denom > eps * max(a * e, eps) else 0.0
+        s = _clip01(s)
+        t = (b * s + f) / e if e_ok else 0.0
+        t_c = _clip01(t)
+        if t != t_c:
+            s = _clip01((b * t_c - c) / (a if a_ok else 1.0))
+        t = t_c
+        if (not e_ok) and a_ok:
+            s = _clip01(-c / a)
+        if not a_ok:
+            s = 0.0
+            t = _clip01(f / e) if e_ok else 0.0
+        qx = (center[0] + s * d1x) - (ax + t * abx)
+        qy = (center[1] + s * d1y) - (ay + t * aby)
+        qz = (center[2] + s * d1z) - (az + t * abz)
+        if math.sqrt(qx * qx + qy * qy + qz * qz) < r:
+            return True
+    return False
+
+
+@njit(cache=True)
+def visible_kernel(center, xyz, cap_a, cap_b, cap_r, margin, out):
+    """``out[m]``: bulb ``xyz[m]`` not hidden by a capsule from ``center`` (numpy twin:
+    :func:`common.sim.occlusion.visible_from`); non-finite rows are not visible."""
+    for m in range(xyz.shape[0]):
+        px, py, pz = xyz[m, 0], xyz[m, 1], xyz[m, 2]
+        if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
+            out[m] = False
+        else:
+            out[m] = not _hidden(center, px, py, pz, cap_a, cap_b, cap_r, margin)
+
+
+@njit(cache=True)
+def project_kernel(xyz, Rm, tv, intr, dist5, width, height, margin, center, cap_a, cap_b,
+                   cap_r, uv, state, dist):
+    """Pixels, visibility state and camera distance of bulbs ``xyz`` (M, 3) into ``uv`` (M, 2),
+    ``state`` (M,) int8 and ``dist`` (M,): the numpy ``Renderer.project`` (world to camera
+    ``Rm @ x + tv``, pinhole with Brown distortion ``dist5`` = k1 k2 p1 p2 k3, ``intr`` = fx fy
+    cx cy, image test with ``margin``, capsule occlusion) per bulb.  NaN ``uv`` where not
+    projectable (absent or behind the camera)."""
+    k1, k2, p1, p2, k3 = dist5[0], dist5[1], dist5[2], dist5[3], dist5[4]
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+    for m in range(xyz.shape[0]):
+        X, Y, Z = xyz[m, 0], xyz[m, 1], xyz[m, 2]
+        ddx, ddy, ddz = X - center[0], Y - center[1], Z - center[2]
+        dist[m] = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz)
+        uv[m, 0] = np.nan
+        uv[m, 1] = np.nan
+        if not (np.isfinite(X) and np.isfinite(Y) and np.isfinite(Z)):
+            state[m] = ABSENT
+            continue
+        xc = X * Rm[0, 0] + Y * Rm[0, 1] + Z * Rm[0, 2] + tv[0]
+        yc = X * Rm[1, 0] + Y * Rm[1, 1] + Z * Rm[1, 2] + tv[1]
+        zc = X * Rm[2, 0] + Y * Rm[2, 1] + Z * Rm[2, 2] + tv[2]
+        if not zc > 1e-9:
+            state[m] = OUTSIDE
+            continue
+        x = xc / zc
+        y = yc / zc
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        u = fx * xd + cx
+        v = fy * yd + cy
+        uv[m, 0] = u
+        uv[m, 1] = v
+        if not (np.isfinite(u) and u >= -0.5 + margin and u <= width - 0.5 - margin
+                and v >= -0.5 + margin and v <= height - 0.5 - margin):
+            state[m] = OUTSIDE
+        elif _hidden(center, X, Y, Z, cap_a, cap_b, cap_r, 0.0):
+            state[m] = OCCLUDED
+        else:
+            state[m] = VISIBLE
+
+
+@njit(cache=True)
+def draw_kernel(img, uv, amp, sx, sy, streak, R, normals, max_subspots):
+    """Add pixel-integrated Gaussian spots with shot noise into the uint8 ``img`` in place.
+
+    Spot ``i``: centre ``uv[i]``, amplitude ``amp[i]``, widths ``sx[i]``, ``sy[i]``; with
+    ``streak`` (n, 2) (an empty array: none) smeared along ``streak[i]`` as
+    ``ceil(|streak| / 0.5)`` (1..``max_subspots``) sub-spots.  Its (2R+1)² patch, origin
+    ``floor(uv[i]) - R``, gets shot noise ``sqrt(value) * normals[i]``, is rounded (half to
+    even) and added to the image with saturation at 0 and 255, spot after spot — the
+    computation of the numpy twin ``Renderer._draw_numpy`` pixel for pixel."""
+    H, W = img.shape
+    n = uv.shape[0]
+    P = 2 * R + 1
+    has_streak = streak.shape[0] > 0
+    acc = np.empty((P, P))
+    ex = np.empty(P + 1)
+    ey = np.empty(P + 1)
+    gx = np.empty(P)
+    gy = np.empty(P)
+    sq2 = math.sqrt(2.0)
+    for i in range(n):
+        fx0 = math.floor(uv[i, 0])
+        fy0 = math.floor(uv[i, 1])
+        x0 = int(fx0) - R
+        y0 = int(fy0) - R
+        nsub = 1
+        if has_streak:
+            ln = math.sqrt(streak[i, 0] * streak[i, 0] + streak[i, 1] * streak[i, 1])
+            q = math.ceil(ln / 0.5)
+            nsub = max_subspots if q > max_subspots else (1 if q < 1 else int(q))
+        a = amp[i] / nsub
+        vol = a * 2 * math.pi * sx[i] * sy[i]
+        rx = 1.0 / (sq2 * sx[i])
+        ry = 1.0 / (sq2 * sy[i])
+        acc[:, :] = 0.0
+        for j in range(nsub):
+            if has_streak:
+                frac = (j + 0.5) / nsub - 0.5
+                cx = uv[i, 0] + frac * streak[i, 0]
+                cy = uv[i, 1] + frac * streak[i, 1]
+            else:
+                cx = uv[i, 0] + 0.0
+                cy = uv[i, 1] + 0.0
+            for p in range(P + 1):
+                ex[p] = math.erf(((fx0 + (p - R)) - 0.5 - cx) * rx)
+                ey[p] = math.erf(((fy0 + (p - R)) - 0.5 - cy) * ry)
+            for p in range(P):
+                gx[p] = 0.5 * (ex[p + 1] - ex[p])
+                gy[p] = 0.5 * (ey[p + 1] - ey[p])
+            for p in range(P):
+                vg = vol * gy[p]
+                for q in range(P):
+                    acc[p, q] += vg * gx[q]
+        ya = max(y0, 0)
+        yb = min(y0 + P, H)
+        xa = max(x0, 0)
+        xb = min(x0 + P, W)
+        for y in range(ya, yb):
+            p = y - y0
+            for x in range(xa, xb):
+                q = x - x0
+                v = acc[p, q]
+                v = v + math.sqrt(v) * normals[i, p, q]
+                w = img[y, x] + np.rint(v)
+                img[y, x] = np.uint8(0.0 if w < 0.0 else (255.0 if w > 255.0 else w))
+
+
+def _warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels now, on empty inputs (no random
+    draws): a capture node's first simulated frame is then not late by the compilation."""
+    if _WARM:
+        return
+    z2, z1 = np.zeros((0, 2)), np.zeros(0)
+    project_kernel(np.zeros((0, 3)), np.eye(3), np.zeros(3), np.ones(4), np.zeros(5), 1, 1, 1.0,
+                   np.zeros(3), _NO_CAPS, _NO_CAPS, _NO_RADII, z2.copy(), np.zeros(0, np.int8),
+                   z1.copy())
+    draw_kernel(np.zeros((1, 1), np.uint8), z2, z1, z1, z1, _NO_STREAK, 1, np.zeros((0, 3, 3)),
+                MAX_SUBSPOTS)
+    _WARM.append(True)
+
+
+_WARM: list = []
 
 
 @dataclass
@@ -97,13 +312,18 @@ class Renderer:
         Stray bright spots in this camera.
     noise_bank : int
         Pregenerated full-frame noise frames.
+    impl : "numba" (default) or "numpy"
+        The spot and occlusion kernels, or their numpy twins (the same frames; tests).
     """
 
     def __init__(self, camera: Camera, rng=None, *, background_dn: float = BACKGROUND_DN,
                  read_noise_dn: float = READ_NOISE_DN, peak_dn: float = PEAK_DN,
                  psf_sigma_px: float = PSF_SIGMA_PX, bulb_m: float = BULB_M,
                  noise_px: float = 0.0, exposure_s: float = 0.0, stray: int = 0,
-                 noise_bank: int = NOISE_BANK):
+                 noise_bank: int = NOISE_BANK, impl: str = "numba"):
+        if impl not in IMPLS:
+            raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+        self.impl = impl
         if not camera.has_extrinsics:
             raise ValueError(f"camera {camera.id} has no extrinsics: cannot render")
         for name, v in (("noise_px", noise_px), ("exposure_s", exposure_s),
@@ -122,6 +342,12 @@ class Renderer:
         self.noise_px = float(noise_px)
         self.exposure_s = float(exposure_s)
         self.center = camera.center_m
+        # the camera model as project_kernel takes it (the extrinsics are fixed)
+        self._center = np.ascontiguousarray(self.center, np.float64)
+        self._Rm = np.ascontiguousarray(camera.R, np.float64)
+        self._tv = np.ascontiguousarray(camera.tvec, np.float64).reshape(3)
+        self._intr = np.array([camera.fx, camera.fy, camera.cx, camera.cy], np.float64)
+        self._dist5 = np.ascontiguousarray(camera.dist, np.float64).reshape(5)
         f = 0.5 * (camera.fx + camera.fy)
         self._f = f
         d_ref = float(np.linalg.norm(np.asarray(TARGET_M) - self.center))
@@ -136,6 +362,9 @@ class Renderer:
         np.clip(bank, 0, 255, out=bank)
         self._bank = bank.astype(np.uint8)  # +0.5 then truncation = rounding
         self._stray = self._make_stray(int(stray))
+        if impl == "numba":
+            _warm_up()
+
 
     # -- model ------------------------------------------------------------------
     def _sigma2(self, d):
@@ -171,6 +400,28 @@ class Renderer:
 
     def project(self, xyz_m, cap_a_m=None, cap_b_m=None, cap_r_m=None):
         """Pixels (M, 2), state (M,), distance (M,) of bulbs (M, 3) with occlusion."""
+        if self.impl == "numpy":
+            return self._project_numpy(xyz_m, cap_a_m, cap_b_m, cap_r_m)
+        # small inputs copied (C order, writable): one compiled signature of the kernel
+        xyz = np.array(xyz_m, np.float64).reshape(-1, 3)
+        M = len(xyz)
+        uv = np.empty((M, 2))
+        state = np.empty(M, np.int8)
+        dist = np.empty(M)
+        if cap_r_m is not None and len(cap_r_m):
+            A = np.array(cap_a_m, np.float64).reshape(-1, 3)
+            B = np.array(cap_b_m, np.float64).reshape(-1, 3)
+            r = np.array(cap_r_m, np.float64).reshape(-1)
+        else:
+            A = B = _NO_CAPS
+            r = _NO_RADII
+        project_kernel(xyz, self._Rm, self._tv, self._intr, self._dist5, self.W, self.H, 1.0,
+                       self._center, A, B, r, uv, state, dist)
+        return uv, state, dist
+
+    def _project_numpy(self, xyz_m, cap_a_m=None, cap_b_m=None, cap_r_m=None):
+        """Numpy twin of :func:`project_kernel` (through ``Camera.project`` and
+        :func:`~common.sim.occlusion.visible_from`)."""
         xyz = np.asarray(xyz_m, float).reshape(-1, 3)
         M = len(xyz)
         state = np.full(M, VISIBLE, np.int8)
@@ -232,6 +483,26 @@ class Renderer:
 
     def _draw(self, img, uv, amp, sx, sy, streak):
         """Add pixel-integrated Gaussian spots (with shot noise) into ``img`` in place."""
+        if self.impl == "numpy":
+            return self._draw_numpy(img, uv, amp, sx, sy, streak)
+        # small inputs copied (C order, writable): one compiled signature of the kernel
+        uv = np.array(uv, np.float64).reshape(-1, 2)
+        n = len(uv)
+        amp = np.array(np.broadcast_to(np.asarray(amp, np.float64), (n,)))
+        sx = np.array(np.broadcast_to(np.asarray(sx, np.float64), (n,)))
+        sy = np.array(np.broadcast_to(np.asarray(sy, np.float64), (n,)))
+        R = int(math.ceil(PATCH_SIGMAS * max(float(sx.max()), float(sy.max()))))
+        if streak is not None:
+            streak = np.array(streak, np.float64).reshape(-1, 2)
+            R += int(math.ceil(0.5 * float(np.abs(streak).max(initial=0.0))))
+        else:
+            streak = _NO_STREAK
+        P = 2 * R + 1
+        normals = self.rng.standard_normal((n, P, P))  # the twin's shot-noise draws
+        draw_kernel(img, uv, amp, sx, sy, streak, R, normals, MAX_SUBSPOTS)
+
+    def _draw_numpy(self, img, uv, amp, sx, sy, streak):
+        """Numpy twin of :func:`draw_kernel` (the same random draws, the same frame)."""
         uv = np.asarray(uv, float).reshape(-1, 2)
         n = len(uv)
         amp = np.broadcast_to(np.asarray(amp, float), (n,))
@@ -306,8 +577,16 @@ def render_rate(quick: bool = True, n_frames: int | None = None) -> list[dict]:
         img, info = r.render(actor.xyz_m[k], actor.cap_a_m[k], actor.cap_b_m[k], actor.cap_r_m)
         n_spots += int((info.state == VISIBLE).sum())
     ms = (time.perf_counter() - t0) / n * 1e3
-    row = {"bench": "spine", "case": "render 640x480", "impl": "sim patches + noise bank",
-           "ms": ms, "per_s": 1e3 / ms, "spots_per_frame": n_spots / n}
+    # the numpy twins of the kernels, same frames
+    rn = Renderer(cam, rng=0, impl="numpy")
+    t0 = time.perf_counter()
+    for i in range(n):
+        k = i % T
+        rn.render(actor.xyz_m[k], actor.cap_a_m[k], actor.cap_b_m[k], actor.cap_r_m)
+    numpy_ms = (time.perf_counter() - t0) / n * 1e3
+    row = {"bench": "spine", "case": "render 640x480",
+           "impl": "sim patches + noise bank, numba kernels", "ms": ms, "per_s": 1e3 / ms,
+           "spots_per_frame": n_spots / n, "numpy_twin_ms": numpy_ms}
     try:
         from capture_node.spots import add_noise, spot_expectation
     except ImportError:

@@ -278,6 +278,94 @@ def test_stray_spots_and_motion_blur(detector_cls):
     assert lit[0.0] <= 5 and lit[0.01] >= 10
 
 
+def test_visible_kernel_matches_visible_from():
+    from common.sim.render import visible_kernel
+
+    rng = np.random.default_rng(7)
+    center = np.array([0.3, -4.0, 1.2])
+    xyz = rng.uniform(-1, 1, (400, 3)) + [0, 0, 1]
+    xyz[:5] = np.nan  # absent bulbs
+    A = rng.uniform(-1, 1, (14, 3)) + [0, 0, 1]
+    B = A + rng.normal(0, 0.3, (14, 3))
+    B[0] = A[0]          # a degenerate capsule (a sphere)
+    B[1] = A[1] + 1e-12  # nearly degenerate
+    B[2] = A[2] + 1e-3 * (center - A[2])  # nearly along the sight lines
+    A[3, 1] = np.nan     # a capsule without a position hides nothing
+    r = rng.uniform(0.02, 0.15, 14)
+    for margin in (0.0, 0.02, -0.01):
+        with np.errstate(invalid="ignore"):
+            want = visible_from(center, xyz, A, B, r, margin)
+        got = np.empty(len(xyz), bool)
+        visible_kernel(center, xyz, A, B, r, margin, got)
+        assert np.array_equal(got, want)
+        assert 0.2 < got[5:].mean() < 0.95  # both outcomes well represented
+
+
+@pytest.mark.parametrize("kw", [{}, {"stray": 6, "noise_px": 0.4}, {"exposure_s": 0.004}])
+def test_render_kernels_match_numpy_twin(walk, kw):
+    cal = default_rig(4)
+    for ci in (0, 2):
+        cam = cal.cameras[ci]
+        fast, ref = (Renderer(cam, rng=ci, impl=impl, **kw) for impl in ("numba", "numpy"))
+        assert fast.impl == "numba" and ref.impl == "numpy"
+        for k in range(0, walk.n_frames, 97):
+            xyz = walk.xyz_m[k].copy()
+            xyz[0] = np.nan                                  # absent
+            xyz[1] = cam.center_m + 2 * (cam.center_m - xyz[2])  # behind the camera
+            mot = walk.xyz_m[k + 1] - walk.xyz_m[k] if "exposure_s" in kw else None
+            a, ia = fast.render(xyz, walk.cap_a_m[k], walk.cap_b_m[k], walk.cap_r_m, mot)
+            b, ib = ref.render(xyz, walk.cap_a_m[k], walk.cap_b_m[k], walk.cap_r_m, mot)
+            assert a.dtype == np.uint8 and a.shape == b.shape
+            assert np.array_equal(ia.state, ib.state)
+            assert ia.state[0] == 3 and ia.state[1] == 1
+            np.testing.assert_allclose(ia.uv_px, ib.uv_px, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(ia.distance_m, ib.distance_m, rtol=1e-14)
+            np.testing.assert_array_equal(ia.peak_dn, ib.peak_dn)
+            d = np.abs(a.astype(int) - b)
+            # the same draws: equal up to math.erf vs scipy's erf on a rounding boundary
+            assert d.max() <= 1 and (d > 0).sum() <= 2
+        # the random streams stayed in step
+        assert fast.rng.integers(1 << 30) == ref.rng.integers(1 << 30)
+    with pytest.raises(ValueError, match="impl"):
+        Renderer(cal.cameras[0], impl="fortran")
+
+
+def test_render_noise_statistics():
+    """The image model's distributions: background level and variance, spot shot noise, the
+    stray lamps' flicker (every frame of the fast renderer)."""
+    cam = Camera.look_at("c", 640, 480, 800.0, (0, -5, 1), (0, 0, 1))
+    r = Renderer(cam, rng=4)
+    bg = np.stack([r.render(np.zeros((0, 3)))[0] for _ in range(20)]).astype(float)
+    # N(8, 8 + 2^2) rounded to whole DN and clipped at 0
+    from scipy.stats import norm
+
+    k = np.arange(256.0)
+    pk = np.diff(norm.cdf(np.r_[-np.inf, k[1:] - 8.5, np.inf], scale=np.sqrt(12.0)))
+    mean = (k * pk).sum()
+    var = (k * k * pk).sum() - mean ** 2
+    assert abs(bg.mean() - mean) < 0.02 and abs(bg.var() - var) < 0.1
+    hist = np.bincount(bg.astype(int).ravel(), minlength=256) / bg.size
+    assert np.abs(hist - pk).max() < 0.003
+    # one bulb rendered 400 times at the same place: the peak pixel's variance is shot noise
+    # (= its mean above the background, 1 e-/DN) plus the background's
+    pts = np.array([[0.0, 0.0, 1.0]])
+    uv = cam.project(pts)[0]
+    y, x = (int(round(c)) for c in uv[::-1])
+    vals = np.array([r.render(pts)[0][y, x] for _ in range(400)], float)
+    a, _ = r.spot_model(np.linalg.norm(pts[0] - cam.center_m))
+    assert 40 < vals.mean() - 8 < a + 1
+    shot = vals.mean() - 8.0
+    assert 0.75 < (vals.var() - var) / shot < 1.3
+    # stray lamps flicker by 3 % (the integrated brightness of a small lamp)
+    rs = Renderer(cam, rng=5, stray=1)
+    u, v = (int(round(c)) for c in rs._stray[0][:2])
+    tot = np.array([rs.render(np.zeros((0, 3)))[0][v - 5:v + 6, u - 5:u + 6].astype(float).sum()
+                    - 8.0 * 121 for _ in range(300)])
+    # variance beyond the shot noise (= the flux) and the 121 background pixels' is the flicker
+    flicker = np.sqrt(max(tot.var() - tot.mean() - 121 * var, 0.0)) / tot.mean()
+    assert 0.018 < flicker < 0.036
+
+
 def test_render_rate_bench():
     from common.sim.bench import run
 
