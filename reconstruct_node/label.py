@@ -46,6 +46,8 @@ from scipy.optimize import linear_sum_assignment
 from common.conventions import MARKER_INDEX as MI
 from common.conventions import MARKERS
 
+from . import _label_kernels as _lk
+
 M = len(MARKERS)
 
 #: Standing adult template (x forward, y left, z up), metres; height about 1.75 m.
@@ -376,6 +378,70 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int
     return out, best[0] / len(RIGID)
 
 
+_LR = np.array(LR_PAIRS, dtype=np.int64)
+
+
+class _FrameCache:
+    """Per-frame quantities of :meth:`Labeller.step`, computed once and only when needed.
+
+    ``dist``: distances between every two points of the frame (the same arithmetic as
+    :meth:`Labeller._costs` and :meth:`LabelState.add`, so the same values);
+    ``costs``: many :meth:`Labeller._costs` queries at once.
+    """
+
+    def __init__(self, labeller: "Labeller", xyz: np.ndarray):
+        self.lr = labeller
+        self.xyz = xyz
+        self._dist = None
+
+    @property
+    def dist(self) -> np.ndarray:
+        if self._dist is None:
+            self._dist = _lk.pair_dist(np.ascontiguousarray(self.xyz, dtype=float))
+        return self._dist
+
+    def costs(self, pts: np.ndarray, cand: np.ndarray, kn: np.ndarray, excl, lab: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Cost of points as candidate labels, many queries at once.
+
+        Query q: the points ``pts[q]`` (U of them) as label ``cand[q]``, with partners the
+        points ``kn`` (labelled: ``lab[kn]``) except those where ``excl[q]`` (None: none
+        excluded).  Returns the costs (Q, U) and whether each query used mirrored
+        statistics (Q,) — what :meth:`Labeller._costs` gives per query, the same values:
+        each query's partner statistics are gathered and compacted as there
+        (:func:`~reconstruct_node._label_kernels.gather_compact`) and sorted by the same
+        ``np.argsort``, one call per partner count.
+        """
+        r = self.lr.rules
+        st = self.lr.state
+        pts = np.ascontiguousarray(pts, dtype=np.int64)
+        cand = np.asarray(cand, dtype=np.int64)
+        Q, U = pts.shape
+        out = np.full((Q, U), np.inf)
+        bor = np.zeros(Q, bool)
+        K = len(kn)
+        if K == 0 or Q == 0:
+            return out, bor
+        kn = np.asarray(kn, dtype=np.int64)
+        labk = lab[kn]
+        if excl is None:
+            excl = np.zeros((Q, K), bool)
+        S, Mu, B, cols, cnt = _lk.gather_compact(cand, MIRROR[cand], labk, MIRROR[labk],
+                                                 np.ascontiguousarray(excl), st.n, st.s1,
+                                                 st.s2, float(r.std_floor_m),
+                                                 float(r.min_samples))
+        D = self.dist
+        lo, hi = int(cnt.min()), int(cnt.max())
+        for c in ((lo,) if lo == hi else np.unique(cnt).tolist()):
+            if c == 0:
+                continue
+            rows = np.arange(Q) if lo == hi else np.flatnonzero(cnt == c)
+            # as _costs: np.argsort of each query's compacted standard deviations
+            pick = np.ascontiguousarray(np.argsort(S[rows, :c], axis=1)[:, :r.partners])
+            _lk.eval_costs(D, pts, kn, rows, pick, cols, S, Mu, B, out, bor)
+        return out, bor
+
+
 @dataclass
 class LabelState:
     """Per-thread labels and inter-marker distance statistics."""
@@ -416,6 +482,7 @@ class Labeller:
         self._last_try = None
         self._pending = None  # (frame, {thread: label}) of a labelling with gaps to confirm
         self._last_try_full = None
+        _lk.warm_up()  # the step's kernels compiled / loaded now, not on a live frame
 
     def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray, confirmed: bool = False,
                  result: tuple | None = None) -> bool:
@@ -468,7 +535,11 @@ class Labeller:
 
     def _costs(self, xyz_u: np.ndarray, cand: list[int], lab: np.ndarray, xyz: np.ndarray,
                mu, sd, exclude=()) -> np.ndarray:
-        """Cost (U, len(cand)) of new points as each candidate label."""
+        """Cost (U, len(cand)) of new points as each candidate label.
+
+        The per-candidate reference of the step's batched :meth:`_FrameCache.costs`
+        (tests compare them); ``self._borrowed``: which costs used mirrored statistics.
+        """
         r = self.rules
         st = self.state
         keep = np.array([l_ not in exclude for l_ in lab.tolist()], bool)
@@ -518,66 +589,115 @@ class Labeller:
             if not self.try_init(t, tids, xyz):
                 return np.full(P, -1)
         lab = np.array([st.label_of.get(int(u), -1) for u in tids], dtype=np.int64)
-        mu, sd = st.mean_std(r.std_floor_m)
-        # two present threads with one label: keep the better fit
-        for L in np.unique(lab[lab >= 0]):
-            who = np.flatnonzero(lab == L)
-            if len(who) > 1:
-                others = lab >= 0
-                others[who] = False
-                c = self._costs(xyz[who], [int(L)], lab[others], xyz[others], mu, sd)[:, 0]
-                best = who[int(np.argmin(c))]
-                for p in who:
-                    if p != best:
-                        st.label_of.pop(int(tids[p]), None)
-                        lab[p] = -1
-                st.events.append({"frame": int(t), "event": "duplicate", "label": MARKERS[L]})
-        new = np.flatnonzero(lab < 0)
-        free = sorted(set(range(M)) - set(lab[lab >= 0].tolist()))
-        if len(new) and free:
-            known = lab >= 0
-            cost = self._costs(xyz[new], free, lab[known], xyz[known], mu, sd)
-            borrowed = self._borrowed
-            fin = np.where(np.isfinite(cost), cost, 1e9)
-            rows, cols = linear_sum_assignment(fin)
-            for i, j in zip(rows, cols):
-                c = cost[i, j]
-                if not c < (r.mirror_max_cost if borrowed[i, j] else r.max_cost):
-                    continue
-                alt = np.delete(cost[i], j)
-                if alt.size and alt.min() < r.margin * c:
-                    continue
-                L = free[j]
-                st.label_of[int(tids[new[i]])] = L
-                lab[new[i]] = L
-                st.events.append({"frame": int(t), "event": "label", "label": MARKERS[L],
-                                  "thread": int(tids[new[i]]), "cost": float(c)})
-        # left/right swaps (tested every swap_every frames)
-        pos = {int(L): p for p, L in enumerate(lab.tolist()) if L >= 0}
-        pairs = LR_PAIRS if t % r.swap_every == 0 else ()
-        for k, (a, b) in enumerate(pairs):
-            if a not in pos or b not in pos:
-                self._swap_run[k] = 0
-                continue
-            pa, pb = pos[a], pos[b]
-            others = np.array([p not in (pa, pb) and lab[p] >= 0 for p in range(P)], bool)
-            c = self._costs(xyz[[pa, pb]], [a, b], lab[others], xyz[others], mu, sd)
-            cur = c[0, 0] + c[1, 1]
-            swp = c[0, 1] + c[1, 0]
-            if np.isfinite(cur) and swp * r.swap_factor < cur:
-                self._swap_run[k] += 1
-            else:
-                self._swap_run[k] = 0
-            if self._swap_run[k] >= r.swap_frames:
-                ua, ub = int(tids[pa]), int(tids[pb])
-                st.label_of[ua], st.label_of[ub] = b, a
-                lab[pa], lab[pb] = b, a
-                self._swap_run[k] = 0
-                st.events.append({"frame": int(t), "event": "swap",
-                                  "labels": [MARKERS[a], MARKERS[b]]})
-        ok = lab >= 0
-        st.add(lab[ok], xyz[ok])
+        fr = _FrameCache(self, xyz)
+        self._dedupe(t, tids, lab, fr)
+        self._assign_new(t, tids, lab, fr)
+        if t % r.swap_every == 0:
+            self._swaps(t, tids, lab, fr)
+        self._accumulate(lab, fr)
         return lab
+
+    def _dedupe(self, t: int, tids: np.ndarray, lab: np.ndarray, fr: "_FrameCache") -> None:
+        """Two present threads with one label: keep the better fit (in label order)."""
+        st = self.state
+        known = lab >= 0
+        if not known.any():
+            return
+        counts = np.bincount(lab[known], minlength=M)
+        for L in np.flatnonzero(counts > 1):
+            who = np.flatnonzero(lab == L)
+            others = np.flatnonzero(lab >= 0)
+            excl = np.isin(others, who)[None]
+            c = fr.costs(who[None], np.array([L]), others, excl, lab)[0][0]
+            best = who[int(np.argmin(c))]
+            for p in who:
+                if p != best:
+                    st.label_of.pop(int(tids[p]), None)
+                    lab[p] = -1
+            st.events.append({"frame": int(t), "event": "duplicate", "label": MARKERS[L]})
+
+    def _assign_new(self, t: int, tids: np.ndarray, lab: np.ndarray, fr: "_FrameCache") -> None:
+        """New threads get the free label of best fit (minimum-cost assignment with a margin)."""
+        r = self.rules
+        st = self.state
+        new = np.flatnonzero(lab < 0)
+        if not len(new):
+            return
+        known = lab >= 0
+        used = np.zeros(M, bool)
+        used[lab[known]] = True
+        free = np.flatnonzero(~used)
+        if not len(free):
+            return
+        kn = np.flatnonzero(known)
+        c, bor = fr.costs(np.broadcast_to(new, (len(free), len(new))), free, kn, None, lab)
+        cost = c.T  # (U, len(free)); bor: per free label
+        fin = np.where(np.isfinite(cost), cost, 1e9)
+        rows, cols = linear_sum_assignment(fin)
+        for i, j in zip(rows, cols):
+            c = cost[i, j]
+            if not c < (r.mirror_max_cost if bor[j] else r.max_cost):
+                continue
+            alt = np.delete(cost[i], j)
+            if alt.size and alt.min() < r.margin * c:
+                continue
+            L = int(free[j])
+            st.label_of[int(tids[new[i]])] = L
+            lab[new[i]] = L
+            st.events.append({"frame": int(t), "event": "label", "label": MARKERS[L],
+                              "thread": int(tids[new[i]]), "cost": float(c)})
+
+    def _swaps(self, t: int, tids: np.ndarray, lab: np.ndarray, fr: "_FrameCache") -> None:
+        """Left/right swaps: each L/R pair present against its swap (all pairs at once)."""
+        r = self.rules
+        st = self.state
+        pos = np.full(M, -1)
+        ok = lab >= 0
+        pos[lab[ok]] = np.flatnonzero(ok)
+        k0 = 0
+        while k0 < len(LR_PAIRS):
+            ks = [k for k in range(k0, len(LR_PAIRS))
+                  if pos[LR_PAIRS[k][0]] >= 0 and pos[LR_PAIRS[k][1]] >= 0]
+            for k in range(k0, len(LR_PAIRS)):
+                if k not in ks:
+                    self._swap_run[k] = 0
+            if not ks:
+                return
+            ab = _LR[ks]  # (n, 2) labels
+            pp = pos[ab]  # (n, 2) points
+            kn = np.flatnonzero(lab >= 0)
+            excl = (kn[None] == pp[:, :1]) | (kn[None] == pp[:, 1:])  # (n, K)
+            # queries 2i (label a) and 2i+1 (label b) of pair i, each over the pair's 2 points
+            c, _ = fr.costs(np.repeat(pp, 2, axis=0), ab.reshape(-1), kn,
+                            np.repeat(excl, 2, axis=0), lab)
+            c = c.reshape(len(ks), 2, 2)  # [pair, label a|b, point a|b]
+            cur = c[:, 0, 0] + c[:, 1, 1]
+            swp = c[:, 1, 0] + c[:, 0, 1]
+            k0 = len(LR_PAIRS)
+            for i, k in enumerate(ks):
+                if np.isfinite(cur[i]) and swp[i] * r.swap_factor < cur[i]:
+                    self._swap_run[k] += 1
+                else:
+                    self._swap_run[k] = 0
+                if self._swap_run[k] >= r.swap_frames:
+                    a, b = (int(v) for v in ab[i])
+                    pa, pb = (int(v) for v in pp[i])
+                    ua, ub = int(tids[pa]), int(tids[pb])
+                    st.label_of[ua], st.label_of[ub] = b, a
+                    lab[pa], lab[pb] = b, a
+                    self._swap_run[k] = 0
+                    st.events.append({"frame": int(t), "event": "swap",
+                                      "labels": [MARKERS[a], MARKERS[b]]})
+                    # the later pairs are tested against the repaired labels
+                    k0 = k + 1
+                    break
+
+    def _accumulate(self, lab: np.ndarray, fr: "_FrameCache") -> None:
+        """The distance statistics of the frame's labelled points."""
+        ok = np.flatnonzero(lab >= 0)
+        if len(ok) >= 2:
+            st = self.state
+            _lk.accumulate(st.n, st.s1, st.s2, lab[ok], ok, fr.dist)
 
 
 @dataclass

@@ -1,0 +1,272 @@
+"""Labeller.step's batched costs and numba kernels against their plain references.
+
+The live step (:meth:`Labeller.step`) computes every cost query of a frame at once
+(:class:`reconstruct_node.label._FrameCache`, kernels in
+:mod:`reconstruct_node._label_kernels`); the per-candidate :meth:`Labeller._costs`
+and the step as it was before (``_reference_step`` below, the same code) are the
+references: labels, events (costs included) and statistics must be *identical*.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from common.conventions import MARKERS
+from reconstruct_node import _label_kernels as lk
+from reconstruct_node.label import (LR_PAIRS, MIRROR, Labeller, LabelRules, LabelState,
+                                    _FrameCache)
+from reconstruct_node.simdots import synthetic_walk
+
+M = len(MARKERS)
+
+
+def _random_state(rng, frames=30, floor_ties=True):
+    """A LabelState with statistics of a noisy walk; some pairs seen rarely or never."""
+    walk = synthetic_walk(1.0, seed=int(rng.integers(1000)))
+    st = LabelState()
+    hidden_early = rng.choice(M, 3, replace=False)
+    for t in range(min(frames, len(walk))):
+        lab = np.arange(M)
+        if t >= 4:  # a few markers hidden after 4 frames: too few samples, mirror stats
+            lab = np.setdiff1d(lab, hidden_early)
+        xyz = walk[t][lab]
+        if not floor_ties:
+            xyz = xyz + rng.normal(0, 0.02, xyz.shape)
+        st.add(lab, xyz)
+    return st, walk
+
+
+def test_pair_dist_and_accumulate_match_numpy():
+    rng = np.random.default_rng(0)
+    for P in (0, 1, 2, 5, 18, 20):
+        xyz = rng.normal(0, 1, (P, 3))
+        assert np.array_equal(lk.pair_dist(xyz), lk.pair_dist_ref(xyz))
+    a = [np.zeros((M, M)) for _ in range(3)]
+    b = [np.zeros((M, M)) for _ in range(3)]
+    st = LabelState()  # the original statistics update, from the points
+    for _ in range(20):
+        P = int(rng.integers(2, 20))
+        xyz = rng.normal(0, 1, (P, 3))
+        K = int(rng.integers(2, min(P, M) + 1))
+        idx = np.sort(rng.choice(P, K, replace=False)).astype(np.int64)
+        lab = rng.choice(M, K, replace=False).astype(np.int64)
+        D = lk.pair_dist(xyz)
+        lk.accumulate(*a, lab, idx, D)
+        lk.accumulate_ref(*b, lab, idx, D)
+        st.add(lab, xyz[idx])
+    for x, y, z in zip(a, b, (st.n, st.s1, st.s2)):
+        assert np.array_equal(x, y) and np.array_equal(x, z)
+    assert a[0].sum() > 0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_gather_and_eval_kernels_match_numpy(seed):
+    rng = np.random.default_rng(seed)
+    st, walk = _random_state(rng)
+    for _ in range(10):
+        K = int(rng.integers(1, M))
+        labk = rng.choice(M, K, replace=False).astype(np.int64)
+        Q = int(rng.integers(1, 8))
+        cand = rng.choice(M, Q).astype(np.int64)
+        excl = rng.random((Q, K)) < 0.2
+        args = (cand, MIRROR[cand], labk, MIRROR[labk], excl, st.n, st.s1, st.s2, 0.01, 10.0)
+        got = lk.gather_compact(*args)
+        ref = lk.gather_compact_ref(*args)
+        assert np.array_equal(got[4], ref[4])
+        for g, r_ in zip(got[:4], ref[:4]):
+            for q in range(Q):  # the used part of every row
+                assert np.array_equal(g[q, :got[4][q]], r_[q, :got[4][q]])
+        S, Mu, B, cols, cnt = got
+        P = K + 3
+        D = lk.pair_dist(rng.normal(0, 1, (P, 3)))
+        kn = np.sort(rng.choice(P, K, replace=False)).astype(np.int64)
+        pts = rng.integers(0, P, (Q, 2)).astype(np.int64)
+        for c in np.unique(cnt):
+            if c == 0:
+                continue
+            rows = np.flatnonzero(cnt == c)
+            pick = np.ascontiguousarray(np.argsort(S[rows, :c], axis=1)[:, :6])
+            o1, b1 = np.full((Q, 2), np.inf), np.zeros(Q, bool)
+            o2, b2 = o1.copy(), b1.copy()
+            lk.eval_costs(D, pts, kn, rows, pick, cols, S, Mu, B, o1, b1)
+            lk.eval_costs_ref(D, pts, kn, rows, pick, cols, S, Mu, B, o2, b2)
+            assert np.array_equal(o1, o2) and np.array_equal(b1, b2)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_batched_costs_equal_per_candidate_costs(seed):
+    """_FrameCache.costs == Labeller._costs, bit for bit (ties at the std floor included)."""
+    rng = np.random.default_rng(seed)
+    st, walk = _random_state(rng, floor_ties=seed % 2 == 0)
+    lr = Labeller(LabelRules(), st)
+    mu, sd = st.mean_std(lr.rules.std_floor_m)
+    if seed % 2 == 0:
+        assert (sd == lr.rules.std_floor_m).sum() > 50  # many ties at the floor
+    for _ in range(8):
+        P = int(rng.integers(3, M + 3))
+        xyz = walk[int(rng.integers(len(walk)))][rng.permutation(M)[:min(P, M)]]
+        if P > M:
+            xyz = np.concatenate([xyz, rng.normal(0, 0.5, (P - M, 3))])
+        lab = np.full(P, -1)
+        K = int(rng.integers(0, min(P, M)))
+        kn = np.sort(rng.choice(P, K, replace=False))
+        lab[kn] = rng.choice(M, K, replace=False)
+        fr = _FrameCache(lr, xyz)
+        new = np.flatnonzero(lab < 0)
+        cand = rng.choice(M, int(rng.integers(1, 6)), replace=False)
+        ref = lr._costs(xyz[new], list(cand), lab[kn], xyz[kn], mu, sd)
+        got, bor = fr.costs(np.broadcast_to(new, (len(cand), len(new))), cand, kn, None, lab)
+        assert np.array_equal(got.T, ref)
+        assert np.array_equal(np.broadcast_to(bor, ref.shape), lr._borrowed)
+        if K >= 3:  # with two partners excluded (the swap test's form)
+            pa, pb = kn[:2]
+            others = kn[2:]
+            ref = lr._costs(xyz[[pa, pb]], list(cand), lab[others], xyz[others], mu, sd)
+            excl = np.broadcast_to(np.isin(kn, [pa, pb]), (len(cand), K))
+            got, _ = fr.costs(np.tile([pa, pb], (len(cand), 1)), cand, kn, excl, lab)
+            assert np.array_equal(got.T, ref)
+
+
+def _reference_step(self, t, tids, xyz):
+    """Labeller.step as it was before the batched costs (per-candidate ``_costs``)."""
+    r = self.rules
+    st = self.state
+    tids = np.asarray(tids)
+    P = len(tids)
+    assert st.initialized
+    lab = np.array([st.label_of.get(int(u), -1) for u in tids], dtype=np.int64)
+    mu, sd = st.mean_std(r.std_floor_m)
+    for L in np.unique(lab[lab >= 0]):
+        who = np.flatnonzero(lab == L)
+        if len(who) > 1:
+            others = lab >= 0
+            others[who] = False
+            c = self._costs(xyz[who], [int(L)], lab[others], xyz[others], mu, sd)[:, 0]
+            best = who[int(np.argmin(c))]
+            for p in who:
+                if p != best:
+                    st.label_of.pop(int(tids[p]), None)
+                    lab[p] = -1
+            st.events.append({"frame": int(t), "event": "duplicate", "label": MARKERS[L]})
+    new = np.flatnonzero(lab < 0)
+    free = sorted(set(range(M)) - set(lab[lab >= 0].tolist()))
+    if len(new) and free:
+        known = lab >= 0
+        cost = self._costs(xyz[new], free, lab[known], xyz[known], mu, sd)
+        borrowed = self._borrowed
+        fin = np.where(np.isfinite(cost), cost, 1e9)
+        rows, cols = linear_sum_assignment(fin)
+        for i, j in zip(rows, cols):
+            c = cost[i, j]
+            if not c < (r.mirror_max_cost if borrowed[i, j] else r.max_cost):
+                continue
+            alt = np.delete(cost[i], j)
+            if alt.size and alt.min() < r.margin * c:
+                continue
+            L = free[j]
+            st.label_of[int(tids[new[i]])] = L
+            lab[new[i]] = L
+            st.events.append({"frame": int(t), "event": "label", "label": MARKERS[L],
+                              "thread": int(tids[new[i]]), "cost": float(c)})
+    pos = {int(L): p for p, L in enumerate(lab.tolist()) if L >= 0}
+    pairs = LR_PAIRS if t % r.swap_every == 0 else ()
+    for k, (a, b) in enumerate(pairs):
+        if a not in pos or b not in pos:
+            self._swap_run[k] = 0
+            continue
+        pa, pb = pos[a], pos[b]
+        others = np.array([p not in (pa, pb) and lab[p] >= 0 for p in range(P)], bool)
+        c = self._costs(xyz[[pa, pb]], [a, b], lab[others], xyz[others], mu, sd)
+        cur = c[0, 0] + c[1, 1]
+        swp = c[0, 1] + c[1, 0]
+        if np.isfinite(cur) and swp * r.swap_factor < cur:
+            self._swap_run[k] += 1
+        else:
+            self._swap_run[k] = 0
+        if self._swap_run[k] >= r.swap_frames:
+            ua, ub = int(tids[pa]), int(tids[pb])
+            st.label_of[ua], st.label_of[ub] = b, a
+            lab[pa], lab[pb] = b, a
+            self._swap_run[k] = 0
+            st.events.append({"frame": int(t), "event": "swap",
+                              "labels": [MARKERS[a], MARKERS[b]]})
+    ok = lab >= 0
+    st.add(lab[ok], xyz[ok])
+    return lab
+
+
+def _scenario(seed, T=170):
+    """A noisy walk whose markers drop out and come back as new threads, points in random
+    order, two extra (ghost-like) points at times, one marker hidden from frame 5 to 60."""
+    rng = np.random.default_rng(seed)
+    walk = synthetic_walk(T / 60.0, seed=seed) + rng.normal(0, 0.002, (T, M, 3))
+    tid = np.arange(M)
+    nxt = 100
+    hidden = {}  # marker -> frames left hidden
+    late = int(rng.integers(M))
+    out = []
+    for t in range(T):
+        for m in list(hidden):
+            hidden[m] -= 1
+            if hidden[m] <= 0:
+                del hidden[m]
+                tid[m] = nxt  # it comes back as a new thread
+                nxt += 1
+        if t > 2 and rng.random() < 0.25:
+            hidden[int(rng.integers(M))] = int(rng.integers(1, 12))
+        present = [m for m in range(M) if m not in hidden and not (m == late and 5 <= t < 60)]
+        if t == 60:
+            tid[late] = nxt
+            nxt += 1
+        xyz = walk[t][present]
+        tids = tid[present]
+        if rng.random() < 0.1:
+            xyz = np.concatenate([xyz, walk[t][rng.integers(M, size=2)] + 0.15])
+            tids = np.concatenate([tids, [nxt, nxt + 1]])
+            nxt += 2
+        perm = rng.permutation(len(tids))
+        out.append((tids[perm], xyz[perm]))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_step_identical_to_the_reference_step(seed):
+    """Labels, events (costs included) and statistics as the per-candidate step's, on
+    dropouts, new threads, extra points, a late marker, forced swaps and duplicates."""
+    frames = _scenario(seed)
+    a = Labeller(LabelRules())
+    b = Labeller(LabelRules())
+    rng = np.random.default_rng(100 + seed)
+    started = False
+    for t, (tids, xyz) in enumerate(frames):
+        if not a.state.initialized:
+            la = a.step(t, tids, xyz)
+            lb = b.step(t, tids, xyz)
+            assert np.array_equal(la, lb)
+            continue
+        if started and t % 17 == 0:  # corrupt both alike: a swap, or two threads one label
+            present = [int(u) for u in tids if int(u) in a.state.label_of]
+            if t % 34 == 0:
+                k = int(rng.integers(len(LR_PAIRS)))
+                inv = {v: u for u, v in a.state.label_of.items()}
+                x, y = LR_PAIRS[k]
+                if x in inv and y in inv:
+                    for s in (a.state, b.state):
+                        s.label_of[inv[x]], s.label_of[inv[y]] = y, x
+            elif len(present) >= 2:
+                u, v = rng.choice(present, 2, replace=False)
+                for s in (a.state, b.state):
+                    s.label_of[int(u)] = s.label_of[int(v)]
+        started = True
+        la = a.step(t, tids, xyz)
+        lb = _reference_step(b, t, tids, xyz)
+        assert np.array_equal(la, lb), t
+    assert a.state.initialized
+    assert a.state.events == b.state.events
+    kinds = {e["event"] for e in a.state.events}
+    assert {"label", "duplicate"} <= kinds
+    assert seed == 0 or "swap" in kinds  # the forced swaps of seeds 1-3 are repaired
+    for x, y in ((a.state.n, b.state.n), (a.state.s1, b.state.s1), (a.state.s2, b.state.s2)):
+        assert np.array_equal(x, y)
+    assert a.state.label_of == b.state.label_of
