@@ -69,46 +69,68 @@ class ReconstructNode:
         self.lost = 0
         self.skipped = 0  # stale frames drained when behind (counted in dropped)
         self.max_backlog = max(1, int(getattr(sec, "max_backlog", 4)))
-        # latency breakdown of the last frames (ms): newest capture -> its message received,
-        # received -> markers published (assembly wait + queue + step)
+        # latency breakdown of the last frames (ms), every part of newest capture -> sent:
+        #   capture_to_arrival  newest capture t_ns -> the frame's last message read by the loop
+        #   read_wait           of that: how long the loop had been busy (not waiting on its
+        #                       socket) when it read it, an upper bound of its time queued there
+        #   camera_spread       first -> last message of the frame read (waiting for cameras)
+        #   release             last message read -> frame released (the release rule)
+        #   queue               released -> its step starts (earlier frames of a backlog)
+        #   step                LiveReconstructor.step, wall (step_cpu: its thread CPU time)
+        #   publish             step end -> markers encoded and sent
+        #   in_node             last message read -> sent (release + queue + step + publish)
         import collections
 
-        self.to_arrival_ms = collections.deque(maxlen=1000)
-        self.in_node_ms = collections.deque(maxlen=1000)
+        self.parts = ("capture_to_arrival", "read_wait", "camera_spread", "release", "queue",
+                      "step", "step_cpu", "publish", "in_node")
+        self.timing = {k: collections.deque(maxlen=1000) for k in self.parts}
+        self.to_arrival_ms = self.timing["capture_to_arrival"]
+        self.in_node_ms = self.timing["in_node"]
 
     def breakdown(self) -> dict:
-        """p50/p99 (ms) of the two parts of the latency over the last 1000 frames."""
+        """p50/p99 (ms) of every part of the latency over the last 1000 frames."""
         np = self.np
         out = {}
-        for name, q in (("capture_to_arrival", self.to_arrival_ms), ("in_node", self.in_node_ms)):
+        for name in self.parts:
+            q = self.timing[name]
             if q:
                 a = np.fromiter(q, float)
-                out[f"{name}_p50_ms"] = float(np.percentile(a, 50))
-                out[f"{name}_p99_ms"] = float(np.percentile(a, 99))
+                p50, p99 = np.percentile(a, (50, 99))
+                out[f"{name}_p50_ms"] = round(float(p50), 3)
+                out[f"{name}_p99_ms"] = round(float(p99), 3)
         return out
 
     def close(self) -> None:
         self.rec.close()
 
-    def feed(self, topic: str, payload: bytes, now_ns: int) -> None:
-        """One received message; raises MessageError for an invalid one."""
+    def feed(self, topic: str, payload: bytes, now_ns: int, busy_ns: int = 0) -> None:
+        """One received message; raises MessageError for an invalid one.
+
+        ``busy_ns``: how long the loop had been busy (not waiting on its socket) when it read
+        the message (an upper bound of the time it sat in the queue; 0 when unknown).
+        """
         from common.messages import decode
 
         msg = decode(payload, "dots")
         if topic != f"dots/{msg['cam']}":
             self.ignored += 1
             return
-        self.asm.add(msg, now_ns)
+        self.asm.add(msg, now_ns, busy_ns)
 
-    def step(self, now_ns: int | None = None) -> list[tuple[str, bytes, int]]:
-        """Process every releasable frame: ``[(topic, payload, latency_ns), ...]``."""
+    def step(self, now_ns: int | None = None, send=None) -> list[tuple[str, bytes, int]]:
+        """Process every releasable frame: ``[(topic, payload, latency_ns), ...]``.
+
+        With ``send(topic, payload)`` each frame's markers go out as soon as they are encoded,
+        not after the later frames of a backlog (the loop passes its publisher's send).
+        """
         from .live import markers_payload, markers_topic
 
-        now = time.time_ns() if now_ns is None else now_ns
+        clock = time.time_ns if now_ns is None else (lambda: now_ns)
+        now = clock()
         out = []
         ready = self.asm.ready(now)
         if len(ready) > self.max_backlog:
-            # behind (machine load, a burst): drain the queue instead of accumulating
+            # far behind (machine overloaded): drain the queue instead of accumulating
             # latency — only the newest max_backlog frames are reconstructed, the
             # stale ones are counted as skipped (status: dropped)
             n_skip = len(ready) - self.max_backlog
@@ -120,7 +142,10 @@ class ReconstructNode:
                 # frames missing before the skipped ones are lost; the skipped are not
                 self.lost += max(0, ready[0][0] - self.last_frame - 1 - n_skip)
             self.last_frame = ready[0][0] - 1
+        timing = self.timing
         for k, msgs in ready:
+            t0 = clock()
+            c0 = time.thread_time_ns()
             uv = {c: m["dots"] for c, m in msgs.items()}
             t_ns = max(m["t_ns"] for m in msgs.values())
             dt = None
@@ -129,17 +154,31 @@ class ReconstructNode:
                 self.rec.interpolate = self.interpolate == "on" or bool(
                     self.np.abs(dt).max() > 0.05)
             fr = self.rec.step(k, uv, dt, t_ns)
+            c1 = time.thread_time_ns()
+            t1 = clock()
             if self.last_frame is not None and k > self.last_frame + 1:
                 self.lost += k - self.last_frame - 1
             self.last_frame = k
-            pub_ns = time.time_ns() if now_ns is None else now_ns
+            pub_ns = clock()
+            topic_ = markers_topic(self.studio)
             payload = markers_payload(fr, self.src, self.seq, pub_ns)
             self.seq += 1
+            if send is not None:
+                send(topic_, payload)
+            t2 = clock()
             arr = self.asm.arrival_ns.pop(k, None)
             if arr is not None:
-                self.to_arrival_ms.append((arr - t_ns) * 1e-6)
-                self.in_node_ms.append((pub_ns - arr) * 1e-6)
-            out.append((markers_topic(self.studio), payload, pub_ns - t_ns))
+                first, last, busy, released = arr
+                timing["capture_to_arrival"].append((last - t_ns) * 1e-6)
+                timing["read_wait"].append(busy * 1e-6)
+                timing["camera_spread"].append((last - first) * 1e-6)
+                timing["release"].append((released - last) * 1e-6)
+                timing["queue"].append((t0 - released) * 1e-6)
+                timing["step"].append((t1 - t0) * 1e-6)
+                timing["step_cpu"].append((c1 - c0) * 1e-6)
+                timing["publish"].append((t2 - t1) * 1e-6)
+                timing["in_node"].append((t2 - last) * 1e-6)
+            out.append((topic_, payload, pub_ns - t_ns))
         return out
 
 
@@ -194,18 +233,24 @@ def main(argv: list[str] | None = None) -> int:
     # pass ever scans it again, so the per-frame collections stay short
     gc.collect()
     gc.freeze()
+    idle_ns = time.time_ns()  # when the loop was last waiting on its socket
     try:
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            t_poll = time.time_ns()
             try:
                 got = sub.recv(POLL_MS)
             except MessageError as e:
                 hb.reject(e)
                 log.warning("rejected a message: %s", e)
                 got = None
+            now = time.time_ns()
+            if got is None or now - t_poll > 20_000:  # the poll waited: the loop was idle
+                idle_ns = now
             while got is not None:
                 topic_, payload = got
                 try:
-                    node.feed(topic_, payload, time.time_ns())
+                    now = time.time_ns()
+                    node.feed(topic_, payload, now, now - idle_ns)
                 except MessageError as e:
                     hb.reject(e)
                     log.warning("rejected %s: %s", topic_, e)
@@ -215,8 +260,7 @@ def main(argv: list[str] | None = None) -> int:
                     hb.reject(e)
                     got = None
             try:
-                for tp, payload, lat in node.step():
-                    pub.send(tp, payload)
+                for tp, payload, lat in node.step(send=pub.send):
                     hb.item(lat / 1e6)
             except Exception as e:  # a bug on one frame must not kill the node
                 hb.error(e)

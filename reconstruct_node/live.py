@@ -68,7 +68,8 @@ class FrameAssembler:
         self.next_index: int | None = None  # smallest index not yet released
         self.counters = {"late": 0, "duplicate": 0, "off_grid": 0, "incomplete": 0,
                          "unknown_camera": 0}
-        self.arrival_ns: dict[int, int] = {}  # released frame -> arrival of its newest message
+        self.arrival_ns: dict[int, tuple] = {}  # released frame -> (first, last arrival, busy,
+        #                                           release) ns, latency breakdown
         self.newest: dict[str, int] = {}  # camera -> newest studio index it delivered
         self.offset_frames = np.zeros(len(self.cam_ids))  # running mean, timestamp mode
         self._n_off = np.zeros(len(self.cam_ids))
@@ -89,7 +90,9 @@ class FrameAssembler:
         self.offset_frames[i] += (off / self.period_ns - self.offset_frames[i]) / self._n_off[i]
         return k
 
-    def add(self, msg: dict, now_ns: int) -> None:
+    def add(self, msg: dict, now_ns: int, busy_ns: int = 0) -> None:
+        """One camera message read at ``now_ns``; ``busy_ns``: how long the reader had been
+        busy when it read it (kept for the frame's newest message, latency breakdown)."""
         cam = msg["cam"]
         if cam not in self.index:
             self.counters["unknown_camera"] += 1
@@ -104,6 +107,7 @@ class FrameAssembler:
             return
         slot["msgs"][cam] = msg
         slot["last"] = now_ns  # arrival of the newest message (latency breakdown)
+        slot["busy"] = busy_ns
         if k > self.newest.get(cam, k - 1):
             self.newest[cam] = k
 
@@ -124,7 +128,9 @@ class FrameAssembler:
                     self.counters["incomplete"] += 1
                 del self.pending[k]
                 self.next_index = k + 1
-                self.arrival_ns[k] = slot.get("last", slot["first"])
+                # first and last arrival, the reader's busy time at the last, release
+                self.arrival_ns[k] = (slot["first"], slot.get("last", slot["first"]),
+                                      slot.get("busy", 0), now_ns)
                 out.append((k, slot["msgs"]))
             else:
                 break

@@ -66,7 +66,14 @@ class _Log:
         self.lat: list[float] = []
         self.labelled: list[int] = []  # labelled markers per published frame
         self.recv_s: list[float] = []
+        self.lat_here: list[float] = []  # capture -> markers received here (ms)
+        self.t_markers: list[int] = []  # their t_ns (newest contributing capture)
         self.dots: dict[str, set] = {}
+        # capture t_ns -> when this process received the newest camera message of that time:
+        # the cameras' capture -> delivered to an idle listener, the reference for the node's
+        # own capture -> read (the difference is the node's loop and scheduling)
+        self.dots_here: dict[int, int] = {}
+        self.dots_lat: dict[str, list] = {}  # per camera: capture -> received here (ms)
         self.status: dict[str, dict] = {}
         self.load: list[float] = []
         self.base: dict = {}  # node counters at the start of the measured window
@@ -75,7 +82,9 @@ class _Log:
         """Forget what came before now (start-up); the node's counters so far become the base."""
         self.t0_ns = time.time_ns()
         self.lat, self.recv_s, self.labelled = [], [], []
+        self.lat_here, self.t_markers = [], []
         self.dots = {c: set() for c in self.dots}
+        self.dots_here, self.dots_lat = {}, {c: [] for c in self.dots_lat}
         self.base = dict(self.status.get("reconstruct", {}))
 
     def take(self, got) -> None:
@@ -84,14 +93,20 @@ class _Log:
         if got is None:
             return
         tp, payload = got
+        now = time.time_ns()
         if tp.startswith("markers/"):
             m = decode(payload, "markers")
             self.lat.append(m["latency_ns"] / 1e6)
-            self.recv_s.append((time.time_ns() - self.t0_ns) * 1e-9)
+            self.lat_here.append((now - m["t_ns"]) * 1e-6)
+            self.t_markers.append(int(m["t_ns"]))
+            self.recv_s.append((now - self.t0_ns) * 1e-9)
             self.labelled.append(int(np.isfinite(np.asarray(m["xyz_m"])[:, 0]).sum()))
         elif tp.startswith("dots/"):
             m = decode(payload, "dots")
             self.dots.setdefault(m["cam"], set()).add(int(m["frame"]))
+            t = int(m["t_ns"])
+            self.dots_here[t] = max(self.dots_here.get(t, 0), now)
+            self.dots_lat.setdefault(m["cam"], []).append((now - t) * 1e-6)
         elif tp.startswith("status/"):
             s = _status(payload)
             self.status[s["src"]] = s
@@ -132,10 +147,13 @@ def _progress(log: _Log, t_s: float, total_s: float, sent: int) -> None:
     a = np.array(log.lat[-600:]) if log.lat else np.array([np.nan])
     st = log.status.get("reconstruct", {})
     w = {k: (st.get(k) or 0) - (log.base.get(k) or 0) for k in ("skipped", "lost", "incomplete")}
+    parts = " ".join(f"{k} {st.get(k + '_p50_ms', float('nan')):.1f}/"
+                     f"{st.get(k + '_p99_ms', float('nan')):.1f}"
+                     for k in ("capture_to_arrival", "read_wait", "release", "queue", "step"))
     print(f"soak {t_s:.0f}/{total_s:.0f} s: {len(log.lat)}/{sent} markers, last-10s p50 "
           f"{np.median(a):.2f} ms p99 {np.percentile(a, 99):.2f} ms; skipped "
-          f"{w['skipped']} lost {w['lost']} incomplete {w['incomplete']}; "
-          f"load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
+          f"{w['skipped']} lost {w['lost']} incomplete {w['incomplete']}; node p50/p99 ms: "
+          f"{parts}; load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
 
 
 def run_capture(args, tmp: Path, log_holder: list) -> dict:
@@ -295,6 +313,43 @@ def run_replay(args, tmp: Path, log_holder: list) -> dict:
     return {"source": "replay", "frames_sent": sent}
 
 
+def _p(a) -> dict:
+    a = np.asarray(a, float)
+    if not a.size:
+        return {}
+    p50, p99 = np.percentile(a, (50, 99))
+    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "n": int(a.size)}
+
+
+#: the node's own parts of its latency (status, last 1000 frames), in order
+NODE_PARTS = ("capture_to_arrival", "read_wait", "camera_spread", "release", "queue", "step",
+              "step_cpu", "publish", "in_node")
+
+
+def split(log: _Log) -> dict:
+    """Where the latency goes (ms, p50/p99): the cameras (their own capture -> publish from
+    their status, and capture -> delivered to this idle process, per camera and for the
+    newest camera of each studio frame), the node's parts (its status: capture -> read by its
+    loop, of which read_wait is the loop's busy time, then release, queue, step, publish),
+    and capture -> markers received here.  The node's capture -> read minus the newest
+    camera's capture -> delivered here is what the node's loop and scheduling add."""
+    out: dict = {}
+    caps = {n: (s.get("latency_p50_ms"), s.get("latency_p99_ms"))
+            for n, s in log.status.items() if n.startswith("capture")}
+    if caps:
+        out["capture_nodes_publish_p50_p99_ms"] = caps
+    if log.dots_lat:
+        out["capture_to_delivered_per_camera"] = {c: _p(v) for c, v in sorted(log.dots_lat.items())}
+    if log.dots_here and log.t_markers:
+        d = [(log.dots_here[t] - t) * 1e-6 for t in log.t_markers if t in log.dots_here]
+        out["capture_to_delivered_newest_camera"] = _p(d)
+    st = log.status.get("reconstruct", {})
+    out["node"] = {k: {"p50": st.get(f"{k}_p50_ms"), "p99": st.get(f"{k}_p99_ms")}
+                   for k in NODE_PARTS if f"{k}_p50_ms" in st}
+    out["capture_to_markers_received_here"] = _p(log.lat_here)
+    return out
+
+
 def summary(args, log: _Log, extra: dict) -> dict:
     a = np.array(log.lat) if log.lat else np.array([np.nan])
     rt = np.array(log.recv_s)
@@ -307,8 +362,7 @@ def summary(args, log: _Log, extra: dict) -> dict:
     counters = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late",
                 "incomplete")
     keys = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late", "incomplete",
-            "capture_to_arrival_p50_ms", "capture_to_arrival_p99_ms", "in_node_p50_ms",
-            "in_node_p99_ms", "initial_labelling")
+            "initial_labelling")
     out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate,
            "node_nice": args.node_nice, **extra,
            "markers_received": len(log.lat),
@@ -322,6 +376,7 @@ def summary(args, log: _Log, extra: dict) -> dict:
            # (p50/p99 of the node's last 1000 frames) as reported last
            "status": {k: (st.get(k) - log.base.get(k, 0) if k in counters and st.get(k)
                           is not None else st.get(k)) for k in keys} if st else None,
+           "split": split(log),
            "load_avg_1min": {"mean": float(np.mean(log.load)) if log.load else None,
                              "max": float(np.max(log.load)) if log.load else None,
                              "end": os.getloadavg()[0]}}

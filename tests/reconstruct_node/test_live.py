@@ -135,6 +135,50 @@ def test_node_step_reconstructs_and_labels():
     assert node.lost == 0
 
 
+def test_node_latency_breakdown_parts():
+    """The status breakdown: capture -> read, the loop's busy time at the read, the spread of
+    the cameras, the release, queue, step and publish parts (here with a fixed clock)."""
+    cams = _rig(4)
+    frames, _ = project_dots(cams, _walk(0.5), noise_px=0.1, seed=2)
+    node = ReconstructNode(_cfg(cams), Calibration(cams))
+    ms = 1_000_000
+    for c, t_ns, p in _dots_msgs(cams, frames[:10]):
+        # camera c's message read (c + 1) ms after the capture; the loop busy 0.5 ms at the last
+        node.feed(f"dots/{cams[c].id}", p, t_ns + (c + 1) * ms, ms // 2 if c == 3 else 0)
+        node.step(t_ns + 5 * ms)  # released 1 ms after the last camera was read
+    b = node.breakdown()
+    assert len(node.timing["step"]) == 10
+    want = {"capture_to_arrival": 4.0, "read_wait": 0.5, "camera_spread": 3.0, "release": 1.0,
+            "queue": 0.0, "step": 0.0, "publish": 0.0, "in_node": 1.0}
+    for k, v in want.items():
+        assert b[f"{k}_p50_ms"] == pytest.approx(v, abs=1e-3), k
+        assert b[f"{k}_p99_ms"] == pytest.approx(v, abs=1e-3), k
+    assert 0 < b["step_cpu_p50_ms"] < 1000  # the step's own CPU time, real clock
+
+
+def test_node_sends_each_frame_before_stepping_the_next():
+    """With send=, a backlog's frames go out one by one as they are done (a frame must not
+    wait for the later frames of its batch to be reconstructed)."""
+    cams = _rig(4)
+    frames, _ = project_dots(cams, _walk(0.5), noise_px=0.1, seed=2)
+    node = ReconstructNode(_cfg(cams, max_backlog=100), Calibration(cams))
+    events = []
+    real = node.rec.step
+
+    def step(k, *a, **kw):
+        events.append(("step", k))
+        return real(k, *a, **kw)
+
+    node.rec.step = step
+    msgs = _dots_msgs(cams, frames[:6])
+    for c, t_ns, p in msgs:  # six frames ready at once
+        node.feed(f"dots/{cams[c].id}", p, t_ns)
+    out = node.step(msgs[-1][1], send=lambda tp, pl: events.append(
+        ("send", decode(pl, "markers")["frame"])))
+    assert len(out) == 6
+    assert events == [e for k in range(6) for e in (("step", k), ("send", k))]
+
+
 def test_async_initial_labelling_matches_inline():
     """The anatomical search in a worker process labels the same threads, a few frames later,
     and never on the critical path (the frame that qualifies is published unlabelled)."""
