@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.conventions import MARKERS
-from common.messages import encode, topic
+from common.messages import MAX_MARKERS, MAX_STR, encode, topic
 
 from .correspond import Grouper, MatchRules, SegmentTable
 from .label import Labeller, LabelRules, LabelState
@@ -379,13 +379,28 @@ class LiveReconstructor:
 
 
 def markers_payload(fr: LiveFrame, src: str, seq: int, now_ns: int | None = None) -> bytes:
-    """The ``markers`` message of a frame (SPEC §3), ``latency_ns`` = now - newest capture."""
+    """The ``markers`` message of a frame (SPEC §3), ``latency_ns`` = now - newest capture.
+
+    The node builds every field itself, so the generic validation (~0.1 ms a frame, most of
+    the encode) is replaced by the checks its construction leaves open — the shapes and the
+    finite unlabelled points; anything off goes through the validated :func:`encode`, which
+    raises the usual :class:`~common.messages.MessageError`.
+    """
     now = time.time_ns() if now_ns is None else now_ns
-    sup = np.clip(fr.support, 0, 65535)
-    return encode("markers", src, seq, int(fr.t_ns), frame=int(fr.frame), labels=list(MARKERS),
-                  xyz_m=fr.xyz_m.astype("<f4"), residual_m=fr.residual_m.astype("<f4"),
-                  support=sup.astype("<u2"), unlabeled_m=fr.unlabeled_m.astype("<f4"),
-                  latency_ns=int(now - fr.t_ns))
+    M = len(MARKERS)
+    xyz = fr.xyz_m.astype("<f4")
+    res = fr.residual_m.astype("<f4")
+    sup = np.clip(fr.support, 0, 65535).astype("<u2")
+    unl = fr.unlabeled_m.astype("<f4")
+    fields = dict(frame=int(fr.frame), labels=list(MARKERS), xyz_m=xyz, residual_m=res,
+                  support=sup, unlabeled_m=unl, latency_ns=int(now - fr.t_ns))
+    t_ns = int(fr.t_ns)
+    ok = (xyz.shape == (M, 3) and res.shape == (M,) and sup.shape == (M,) and unl.ndim == 2
+          and unl.shape[1] == 3 and len(unl) <= MAX_MARKERS and 0 <= t_ns < 2**63
+          and -(2**63) <= fields["frame"] < 2**63 and -(2**63) <= fields["latency_ns"] < 2**63
+          and type(src) is str and len(src) <= MAX_STR and 0 <= seq <= 2**64 - 1
+          and (not unl.size or bool(np.isfinite(unl).all())))
+    return encode("markers", src, seq, t_ns, check=not ok, **fields)
 
 
 def markers_topic(studio: str) -> str:

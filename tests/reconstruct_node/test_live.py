@@ -444,3 +444,31 @@ def test_close_stops_a_busy_labelling_worker():
     with pytest.raises(ProcessLookupError):
         os.kill(int(pid), 0)
     assert time.monotonic() - t0 < 90  # the process exited without waiting for the sleep
+
+
+def test_markers_payload_is_the_validated_encoding():
+    """markers_payload skips the generic validation only where its own checks cover it: the
+    bytes are those of the validated encode, and a bad frame still raises the same error."""
+    from common.conventions import MARKERS
+    from reconstruct_node.live import LiveFrame, markers_payload
+
+    rng = np.random.default_rng(5)
+    for k in range(20):
+        xyz = rng.normal(size=(18, 3))
+        xyz[rng.integers(0, 18, 3)] = np.nan
+        res = np.abs(rng.normal(size=18)) * 1e-3
+        sup = rng.integers(0, 70000, 18)  # clipped to u2
+        fr = LiveFrame(k, xyz, res, sup, rng.normal(size=(k % 4, 3)), 10**18 + k, 4)
+        want = encode("markers", "reconstruct", k, fr.t_ns, frame=k, labels=list(MARKERS),
+                      xyz_m=xyz.astype("<f4"), residual_m=res.astype("<f4"),
+                      support=np.clip(sup, 0, 65535).astype("<u2"),
+                      unlabeled_m=fr.unlabeled_m.astype("<f4"), latency_ns=123)
+        assert markers_payload(fr, "reconstruct", k, fr.t_ns + 123) == want
+    bad = LiveFrame(1, xyz, res, sup, np.array([[0.0, np.nan, 1.0]]), 10**18, 4)
+    with pytest.raises(MessageError) as ei:
+        markers_payload(bad, "reconstruct", 1)
+    assert (ei.value.reason, ei.value.field) == ("finite", "unlabeled_m")
+    short = LiveFrame(1, xyz[:17], res, sup, np.zeros((0, 3)), 10**18, 4)
+    with pytest.raises(MessageError) as ei:
+        markers_payload(short, "reconstruct", 1)
+    assert ei.value.reason == "shape"
