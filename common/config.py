@@ -102,7 +102,7 @@ class ReconstructSection:
     segment_slow: bool = True
     interpolate: str = "auto"  # auto | on | off: 2-D tracks to studio time (unsynchronized)
     pair_accept_m: float = 0.0012  # two lone segments: mean two-ray error below this
-    max_backlog: int = 4  # live: frames ready at once beyond this many newest are skipped
+    max_backlog: int = 30  # live: frames ready at once beyond this many newest are skipped (0.5 s)
 
 
 @dataclass(frozen=True)
