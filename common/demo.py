@@ -146,34 +146,63 @@ def _compare_calibrations(est_path: Path, true_path: Path) -> dict:
 
 
 # ---------------------------------------------------------------------------
+def toml_value(v) -> str:
+    """A TOML value: bool, int, finite float, or a string (escaped: a path may hold quotes
+    or backslashes; JSON's string escapes are TOML basic-string escapes)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if v != v or v in (float("inf"), float("-inf")):
+            raise ValueError(f"no TOML for the float {v}")
+        return repr(v)
+    return json.dumps(str(v))
+
+
+def studio_toml(studio: dict, cameras: list[dict], **sections: dict) -> str:
+    """The text of a studio TOML: ``[studio]``, one ``[[camera]]`` per map, then each
+    ``[section]`` (``reconstruct={...}``, ...) — the one writer of the demo and the soaks."""
+    lines = ["[studio]"] + [f"{k} = {toml_value(v)}" for k, v in studio.items()] + [""]
+    for cam in cameras:
+        lines += ["[[camera]]"] + [f"{k} = {toml_value(v)}" for k, v in cam.items()] + [""]
+    for name, sec in sections.items():
+        lines += [f"[{name}]"] + [f"{k} = {toml_value(v)}" for k, v in sec.items()] + [""]
+    return "\n".join(lines)
+
+
+def walk_source(seconds: float, cameras: int, epoch_ns, seed: int = WALK_SEED) -> str:
+    """The ``sim:`` source of one camera of the demo's walk (``builtin:walk``), every camera on
+    one studio-wide ``epoch_ns`` (scene time 0) so that they watch the same scene."""
+    return (f"sim:builtin:walk?seconds={seconds:g}&seed={seed}&cameras={cameras}"
+            f"&epoch_ns={epoch_ns}")
+
+
 def _write_studio(out: Path, ports: dict, calibration: Path, arm_session: Path | None,
                   seconds: float, epoch_ns: int) -> Path:
-    lines = ['[studio]', 'name = "demo"', 'rate_hz = 60',
-             f'sessions_dir = "{out}"', f'recorder_publish = "tcp://127.0.0.1:{ports["recorder"]}"',
-             '']
-    for i in range(N_CAMERAS):
-        cid = f"cam{i + 1}"
-        lines += ['[[camera]]', f'id = "{cid}"',
-                  f'source = "sim:builtin:walk?seconds={seconds + 30:g}&seed={WALK_SEED}'
-                  f'&cameras={N_CAMERAS}&epoch_ns={epoch_ns}"',
-                  f'publish = "tcp://127.0.0.1:{ports[cid]}"', 'fps = 60', '']
+    cams = [{"id": f"cam{i + 1}", "source": walk_source(seconds + 30, N_CAMERAS, epoch_ns),
+             "publish": f"tcp://127.0.0.1:{ports[f'cam{i + 1}']}", "fps": 60}
+            for i in range(N_CAMERAS)]
+    sections = {}
     if arm_session is not None:
-        lines += ['[[camera]]', f'id = "{ARM_CAMERA}"', f'source = "replay:{arm_session}"',
-                  f'publish = "tcp://127.0.0.1:{ports[ARM_CAMERA]}"', 'fps = 30',
-                  'frames = "ycrcb8"', '']
-    lines += ['[reconstruct]', f'publish = "tcp://127.0.0.1:{ports["reconstruct"]}"',
-              f'calibration = "{calibration}"', '']
+        cams.append({"id": ARM_CAMERA, "source": f"replay:{arm_session}",
+                     "publish": f"tcp://127.0.0.1:{ports[ARM_CAMERA]}", "fps": 30,
+                     "frames": "ycrcb8"})
+    sections["reconstruct"] = {"publish": f"tcp://127.0.0.1:{ports['reconstruct']}",
+                               "calibration": str(calibration)}
     if arm_session is not None:
-        lines += ['[tracker]', f'publish = "tcp://127.0.0.1:{ports["tracker"]}"',
-                  f'control = "tcp://127.0.0.1:{ports["tracker_control"]}"',
-                  f'camera = "{ARM_CAMERA}"', f'arm = "{arm_session / "arm.toml"}"',
-                  f'calibration = "{arm_session / "ground_truth" / "calibration.toml"}"',
-                  f'background = "replay:{arm_session}"',
-                  'rate_hz = 30', '']
-    lines += ['[synth]', f'publish = "tcp://127.0.0.1:{ports["synth"]}"',
-              f'command = "tcp://127.0.0.1:{ports["synth_command"]}"', '']
+        sections["tracker"] = {"publish": f"tcp://127.0.0.1:{ports['tracker']}",
+                               "control": f"tcp://127.0.0.1:{ports['tracker_control']}",
+                               "camera": ARM_CAMERA, "arm": str(arm_session / "arm.toml"),
+                               "calibration": str(arm_session / "ground_truth"
+                                                  / "calibration.toml"),
+                               "background": f"replay:{arm_session}", "rate_hz": 30}
+    sections["synth"] = {"publish": f"tcp://127.0.0.1:{ports['synth']}",
+                         "command": f"tcp://127.0.0.1:{ports['synth_command']}"}
     path = out / "studio.toml"
-    path.write_text("\n".join(lines))
+    path.write_text(studio_toml({"name": "demo", "rate_hz": 60, "sessions_dir": str(out),
+                                 "recorder_publish": f"tcp://127.0.0.1:{ports['recorder']}"},
+                                cams, **sections))
     return path
 
 
