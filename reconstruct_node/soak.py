@@ -114,15 +114,16 @@ class _Log:
 
 def _studio(tmp: Path, cams, ports, node_port, rate, source_specs) -> Path:
     from common.calibration import Calibration, save_calibration
+    from common.demo import studio_toml
 
     save_calibration(Calibration(cams), tmp / "cal.toml")
-    lines = ["[studio]", 'name = "soak"', f"rate_hz = {rate}", ""]
-    for i, c in enumerate(cams):
-        lines += ["[[camera]]", f'id = "{c.id}"', f'source = "{source_specs[i]}"',
-                  f'publish = "tcp://127.0.0.1:{ports[i]}"', f"fps = {rate:g}", ""]
-    lines += ["[reconstruct]", f'publish = "tcp://127.0.0.1:{node_port}"',
-              f'calibration = "{tmp / "cal.toml"}"']
-    (tmp / "studio.toml").write_text("\n".join(lines) + "\n")
+    text = studio_toml({"name": "soak", "rate_hz": float(rate)},
+                       [{"id": c.id, "source": source_specs[i],
+                         "publish": f"tcp://127.0.0.1:{ports[i]}", "fps": float(rate)}
+                        for i, c in enumerate(cams)],
+                       reconstruct={"publish": f"tcp://127.0.0.1:{node_port}",
+                                    "calibration": str(tmp / "cal.toml")})
+    (tmp / "studio.toml").write_text(text)
     return tmp / "studio.toml"
 
 
@@ -158,14 +159,14 @@ def _progress(log: _Log, t_s: float, total_s: float, sent: int) -> None:
 
 def run_capture(args, tmp: Path, log_holder: list) -> dict:
     """4 capture-node processes (sim: walk) -> reconstruct-node; the soak listens."""
+    from common.demo import walk_source
     from common.sim.rig import default_rig
     from common.transport import Subscriber, free_port
 
     cams = default_rig(args.cameras).cameras
     ports = [free_port() for _ in cams]
     node_port = free_port()
-    specs = [f"sim:builtin:walk?seconds={args.seconds + 60:g}&seed={WALK_SEED}"
-             f"&cameras={args.cameras}&epoch_ns=EPOCH" for _ in cams]
+    specs = [walk_source(args.seconds + 60, args.cameras, "EPOCH", WALK_SEED) for _ in cams]
     procs: dict[str, subprocess.Popen] = {}
     sub = Subscriber([f"tcp://127.0.0.1:{node_port}"] + [f"tcp://127.0.0.1:{p}" for p in ports],
                      ["markers/", "status/", "dots/"])

@@ -472,3 +472,23 @@ def test_markers_payload_is_the_validated_encoding():
     with pytest.raises(MessageError) as ei:
         markers_payload(short, "reconstruct", 1)
     assert ei.value.reason == "shape"
+
+
+def test_soak_studio_is_the_demo_writer(tmp_path):
+    """The soak's studio TOML (the demo's writer): cameras, sources, ports and calibration
+    as given, also for a directory whose name TOML must escape."""
+    from common.config import load_config
+    from common.demo import walk_source
+    from reconstruct_node.soak import _studio
+
+    cams = _rig(4)
+    d = tmp_path / 'a "quoted" \\ dir'
+    d.mkdir()
+    specs = [walk_source(12, 4, 123) for _ in cams]
+    cfg = load_config(_studio(d, cams, [7001, 7002, 7003, 7004], 7100, 60.0, specs))
+    assert cfg.studio.name == "soak" and cfg.studio.rate_hz == 60.0
+    assert [c.id for c in cfg.cameras] == [c.id for c in cams]
+    assert [c.publish for c in cfg.cameras] == [f"tcp://127.0.0.1:{p}" for p in range(7001, 7005)]
+    assert cfg.cameras[0].source == "sim:builtin:walk?seconds=12&seed=7&cameras=4&epoch_ns=123"
+    assert cfg.reconstruct.publish == "tcp://127.0.0.1:7100"
+    assert cfg.reconstruct.calibration == str(d / "cal.toml")
