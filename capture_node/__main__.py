@@ -80,8 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the node's threads SCHED_FIFO at priority PRIO (1-99; needs "
                    "CAP_SYS_NICE or an RLIMIT_RTPRIO; 0: off, the default)")
     p.add_argument("--latency-log", metavar="NPY",
-                   help="write every published frame's (t_ns, capture->publish ns) here at exit "
-                   "(int64 (N, 2) .npy; the soak reads it)")
+                   help="write every published frame's (t_ns, capture->publish ns, capture->"
+                   "frame-in-hand ns, loop CPU ns from frame in hand to sent) here at exit "
+                   "(int64 (N, 4) .npy; the soak reads it)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -248,7 +249,11 @@ def run(args) -> int:
     end = time.monotonic() + args.seconds if args.seconds > 0 else None
     log.info("%s: %s -> %s (%dx%d @ %.0f Hz)", node, s.source, s.publish, w, h, s.fps)
     lat_ns = array("q")  # capture->publish of every published frame
+    # --latency-log: due/capture time, capture->frame in hand, CPU of the frame's path
     t_log = array("q") if args.latency_log else None
+    read_log = array("q") if args.latency_log else None
+    cpu_log = array("q") if args.latency_log else None
+    thread_time_ns = time.thread_time_ns
     _set_timer_slack(TIMER_SLACK_NS)
     if args.realtime:
         _set_realtime(args.realtime)
@@ -284,6 +289,9 @@ def run(args) -> int:
                 if src.state == "ended":
                     break
                 continue
+            if t_log is not None:
+                t_hand = time.time_ns()
+                c_hand = thread_time_ns()
             try:
                 state, msgs = step(state, frame, triggered=trig.fired() if trig else False)
             except Exception as e:
@@ -298,7 +306,9 @@ def run(args) -> int:
                 lat = time.time_ns() - frame.t_ns
                 lat_ns.append(lat)
                 if t_log is not None:
+                    cpu_log.append(thread_time_ns() - c_hand)
                     t_log.append(frame.t_ns)
+                    read_log.append(t_hand - frame.t_ns)
                 hb.item(lat * 1e-6)
             # housekeeping after the frame is out
             hb.state = src.state
@@ -319,7 +329,9 @@ def run(args) -> int:
                  np.percentile(a, 50), np.percentile(a, 99), a.max())
     if t_log is not None:
         np.save(args.latency_log, np.stack([np.frombuffer(t_log, np.int64),
-                                            np.frombuffer(lat_ns, np.int64)], axis=1))
+                                            np.frombuffer(lat_ns, np.int64),
+                                            np.frombuffer(read_log, np.int64),
+                                            np.frombuffer(cpu_log, np.int64)], axis=1))
     print(f"{node}: {state.n_frames} frames, {state.n_dots} dots, dropped {state.dropped_total}, "
           f"bad frames {state.bad_frames}, overflow {state.overflow_total}, "
           f"cpu {time.process_time() - cpu0:.2f} s in {time.monotonic() - t_run0:.1f} s",

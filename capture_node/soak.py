@@ -11,7 +11,9 @@ on its own free port, and one subscriber (this process) that receives and valida
 frames dropped by the node (the ``dropped`` field: the virtual camera overwrote frames the node
 was too slow to take), the node's own capture->publish latency (frame due time -> just after the
 zmq send, every frame, from the log each node writes with ``--latency-log``): p50 / p99 / max over
-the run and p99 of every minute, and capture->receive percentiles measured by the subscriber.
+the run and p99 of every minute, split into capture->frame in hand (the wake-up) and frame in
+hand->sent with that path's CPU time, and capture->receive percentiles measured by the
+subscriber.
 The load average is sampled every 10 s.  Prints a final table; ``--json`` writes the summary and
 a PNG beside it (latency histograms and per-minute p99).
 """
@@ -43,6 +45,11 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--markers", type=int, default=18)
     ap.add_argument("--json", help="write the summary here (and a PNG beside it)")
+    ap.add_argument("--sim", action="store_true",
+                    help="instead of the pre-loaded images, every node renders its camera of "
+                    "the simulated studio live (sim:builtin:walk at --fps, cameras cam1..camN "
+                    "of the default rig, one scene epoch: the nodes' frames are due at the "
+                    "same instants, like triggered cameras)")
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
                     help="extra capture-node argument (repeat; e.g. --node-arg=--realtime=10)")
     a = ap.parse_args(argv)
@@ -62,24 +69,39 @@ def main(argv=None) -> int:
 
     Detector(a.width, a.height, threshold=20).detect(np.zeros((a.height, a.width), np.uint8))
     tmp = Path(tempfile.mkdtemp(prefix="lumocap-soak-"))
-    rng = np.random.default_rng(0)
-    for i in range(16):
-        cv2.imwrite(str(tmp / f"f{i:03d}.png"),
-                    spots.render((a.height, a.width), a.markers, rng)[0])
+    if a.sim:
+        if (a.width, a.height) != (640, 480):
+            ap.error("--sim renders the default rig's 640x480 cameras")
+        from common.sim.render import Renderer  # compile (or load) the render kernels here
+        from common.sim.rig import default_rig
+
+        Renderer(default_rig(a.nodes).cameras[0], rng=0)
+        # scene time 0 a little ahead, for the nodes to start (numba cache load)
+        epoch_ns = time.time_ns() + 8_000_000_000
+        spec = (f"sim:builtin:walk?seconds={a.seconds + 60:g}&seed=7&cameras={a.nodes}"
+                f"&rate={a.fps:g}&loop=1&epoch_ns={epoch_ns}")
+        cams = [f"cam{k + 1}" for k in range(a.nodes)]
+    else:
+        rng = np.random.default_rng(0)
+        for i in range(16):
+            cv2.imwrite(str(tmp / f"f{i:03d}.png"),
+                        spots.render((a.height, a.width), a.markers, rng)[0])
+        spec = f"images:{tmp}/*.png"
+        cams = [f"soak{k}" for k in range(a.nodes)]
     eps, procs, logs = [], [], []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for k in range(a.nodes):
         ep = f"tcp://127.0.0.1:{free_port()}"
         eps.append(ep)
         logs.append(tmp / f"latency{k}.npy")
-        cmd = [sys.executable, "-m", "capture_node", "--camera", f"soak{k}", "--source",
-               f"images:{tmp}/*.png", "--width", str(a.width), "--height", str(a.height),
+        cmd = [sys.executable, "-m", "capture_node", "--camera", cams[k], "--source", spec,
+               "--width", str(a.width), "--height", str(a.height),
                "--fps", str(a.fps), "--pace", "--loop", "--publish", ep, "--threshold", "20",
                "--seconds", str(a.seconds + 3), "--latency-log", str(logs[-1]), *a.node_arg]
         procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                       text=True, env=env))
     sub = Subscriber(eps, ["dots/"])
-    per = {f"soak{k}": {"n": 0, "gaps": 0, "dropped": 0, "lat": [], "last_seq": None,
+    per = {cams[k]: {"n": 0, "gaps": 0, "dropped": 0, "lat": [], "last_seq": None,
                         "bad": 0, "first": None, "last": None} for k in range(a.nodes)}
     t_start = None
     t_stop = None
@@ -162,7 +184,8 @@ def main(argv=None) -> int:
             minute_p99[cam] = node["minute_p99_ms"]
         rows.append(row)
     summary = {"nodes": a.nodes, "fps": a.fps, "width": a.width, "height": a.height,
-               "markers": a.markers, "node_args": a.node_arg, "seconds": elapsed, "rows": rows,
+               "markers": a.markers, "source": "sim" if a.sim else "images",
+               "node_args": a.node_arg, "seconds": elapsed, "rows": rows,
                "minute_publish_p99_ms": minute_p99,
                "load_average_samples": loads, "load_average_end": os.getloadavg()}
     print(_table(summary))
@@ -184,9 +207,19 @@ def _node_latency(path: Path):
         t_lat = np.load(path)
     except (OSError, ValueError):
         return None
-    if t_lat.ndim != 2 or t_lat.shape[1] != 2 or len(t_lat) == 0:
+    if t_lat.ndim != 2 or t_lat.shape[1] < 2 or len(t_lat) == 0:
         return None
     lat = t_lat[:, 1] * 1e-6
+    parts = {}
+    if t_lat.shape[1] >= 4:  # capture->frame in hand, and the frame path's CPU time
+        rd = t_lat[:, 2] * 1e-6
+        cpu = t_lat[:, 3] * 1e-3
+        parts = {"read_latency_p50_ms": float(np.percentile(rd, 50)),
+                 "read_latency_p99_ms": float(np.percentile(rd, 99)),
+                 "path_latency_p50_ms": float(np.percentile(lat - rd, 50)),
+                 "path_latency_p99_ms": float(np.percentile(lat - rd, 99)),
+                 "path_cpu_p50_us": float(np.percentile(cpu, 50)),
+                 "path_cpu_p99_us": float(np.percentile(cpu, 99))}
     minute = (t_lat[:, 0] - t_lat[0, 0]) // 60_000_000_000
     # every minute of the node's run; a last one shorter than 30 s (the node runs 3 s past
     # the soak) is left out
@@ -196,7 +229,7 @@ def _node_latency(path: Path):
                         "publish_latency_p50_ms": float(np.percentile(lat, 50)),
                         "publish_latency_p99_ms": float(np.percentile(lat, 99)),
                         "publish_latency_max_ms": float(lat.max()),
-                        "publish_over_1ms_pct": float(100.0 * np.mean(lat > 1.0))},
+                        "publish_over_1ms_pct": float(100.0 * np.mean(lat > 1.0)), **parts},
             "minute_p99_ms": per_min, "lat": lat}
 
 
@@ -204,7 +237,8 @@ def _table(summary: dict) -> str:
     def f(v, fmt="{:.3f}"):
         return "-" if v is None else fmt.format(v)
 
-    head = (f"{summary['nodes']} nodes, {summary['width']}x{summary['height']} @ "
+    head = (("live sim:builtin:walk, " if summary.get("source") == "sim" else "")
+            + f"{summary['nodes']} nodes, {summary['width']}x{summary['height']} @ "
             f"{summary['fps']:.0f} Hz, {summary['seconds']:.0f} s; load average "
             f"{min(summary['load_average_samples']):.2f}-"
             f"{max(summary['load_average_samples']):.2f} (1-min, sampled every 10 s)"
@@ -222,6 +256,16 @@ def _table(summary: dict) -> str:
                 f(r["recv_latency_p99_ms"]), f(r["recv_latency_max_ms"], "{:.2f}"),
                 f(r.get("node_cpu_pct"), "{:.1f}"))
         lines.append(" ".join(f"{v:>9}" for v in vals))
+    if any("read_latency_p50_ms" in r for r in summary["rows"]):
+        lines.append("capture->publish split: read = capture->frame in hand (the wake-up at the "
+                     "due time), path = frame in hand->sent (ms); path cpu = its CPU time (us)")
+        cols = ("camera", "read p50", "read p99", "path p50", "path p99", "cpu p50", "cpu p99")
+        lines.append(" ".join(f"{c:>9}" for c in cols))
+        for r in summary["rows"]:
+            vals = (r["camera"], f(r.get("read_latency_p50_ms")), f(r.get("read_latency_p99_ms")),
+                    f(r.get("path_latency_p50_ms")), f(r.get("path_latency_p99_ms")),
+                    f(r.get("path_cpu_p50_us"), "{:.0f}"), f(r.get("path_cpu_p99_us"), "{:.0f}"))
+            lines.append(" ".join(f"{v:>9}" for v in vals))
     for cam, p99s in summary["minute_publish_p99_ms"].items():
         lines.append(f"{cam} capture->publish p99 per minute (ms): "
                      + " ".join(f"{v:.3f}" for v in p99s))

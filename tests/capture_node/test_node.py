@@ -304,8 +304,11 @@ def test_node_process_publishes_and_stops_on_sigterm(tmp_path, endpoint, spawn_c
     # the latency log: every published frame's due time (on the 10 ms grid) and its
     # capture->publish time (positive, the same frames the exit line counts)
     log = np.load(tmp_path / "lat.npy")
-    assert log.dtype == np.int64 and log.shape[1] == 2 and len(log) >= len(dots)
+    assert log.dtype == np.int64 and log.shape[1] == 4 and len(log) >= len(dots)
     assert np.all(np.diff(log[:, 0]) > 0) and np.all(log[:, 1] > 0)
+    # split: capture->frame in hand, then the frame's path; its CPU time is a part of it
+    assert np.all(log[:, 2] >= 0) and np.all(log[:, 2] < log[:, 1])
+    assert np.all(log[:, 3] > 0) and np.median(log[:, 3]) <= np.median(log[:, 1] - log[:, 2])
     steps = np.diff(log[:, 0]) / 10_000_000
     assert np.allclose(steps, np.round(steps), atol=1e-6)
     assert f"capture-c1: {len(log)} frames" in p.stderr.read()
