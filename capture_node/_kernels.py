@@ -7,10 +7,14 @@ a width divisible by 8 (the word path) the column maxima of a strip's rows are t
 vectorised byte-maximum loop (the one read of the frame: the memory floor) and its 8-pixel groups
 holding a hot byte found with a SWAR test on uint64 words; each row of a hot strip is then
 SWAR-tested only in those words.  Other frames take the row path (each row's maximum, then a
-SWAR or per-pixel scan of the hot rows); both give the same runs of hot columns.  Only the
-columns of hot runs (dilated by one pixel) in a row and its two neighbours can hold a dot: their
-blurred values are computed (branch-free, vectorised) into a span buffer and tested, the rest of
-the frame is read once and never blurred.  The per-dot helpers index their scratch arrays in 2-D
+SWAR or per-pixel scan of the hot rows); both give the same runs of hot columns.  A cold strip
+after two cold rows is skipped whole (no per-row work).  Only the columns of hot runs (dilated by
+one pixel) in a row and its two neighbours can hold a dot: their blurred values are computed
+(separably: each column's vertical sum once, slid along the row in registers; unsigned indices,
+so no negative-index wraparound code) into a span buffer, and the span's candidates (above the
+threshold and not below their two row neighbours) are listed without a branch per pixel; with a
+scalar background the threshold test is one exact integer comparison.  The rest of the frame is
+read once and never blurred.  The per-dot helpers index their scratch arrays in 2-D
 instead of taking row views (numba reference-counts every view with atomics: they were most of
 the per-dot time); the scan helpers are inlined.
 
@@ -619,26 +623,37 @@ def _plateau(img, y0, x0, v16, stack, visit, vid, H, W):
 
 @njit(cache=True, inline="always")
 def _B_span(img, brow, sl, r, xa, xb, H, W):
-    """Blurred row r, columns [xa, xb], into row ``sl`` of ``brow``.
+    """Blurred row r, columns [xa, xb] (edges replicated), into row ``sl`` of ``brow``; returns
+    their maximum.
 
-    The interior loop has no edge clamps and no branches, so it vectorises; the (at most two)
-    edge columns go through :func:`_blur_at`.
+    Separable: the vertical [1 2 1] sums of the columns are made once each and slid along the
+    row in registers (3 loads a pixel instead of 9); unsigned indices (numba adds no
+    negative-index wraparound) and no edge branch inside the loop.
     """
-    rm = r - 1 if r > 0 else 0
-    rp = r + 1 if r < H - 1 else H - 1
-    lo = max(xa, 1)
-    hi = min(xb, W - 2)
-    for x in range(lo, hi + 1):  # 2-D indexing: no row views (no reference counting)
-        brow[sl, x] = (np.int32(img[rm, x - 1]) + 2 * np.int32(img[rm, x])
-                       + np.int32(img[rm, x + 1])
-                       + 2 * (np.int32(img[r, x - 1]) + 2 * np.int32(img[r, x])
-                              + np.int32(img[r, x + 1]))
-                       + np.int32(img[rp, x - 1]) + 2 * np.int32(img[rp, x])
-                       + np.int32(img[rp, x + 1]))
-    if xa < lo:
-        brow[sl, xa] = _blur_at(img, r, xa, H, W)
-    if xb > hi:
-        brow[sl, xb] = _blur_at(img, r, xb, H, W)
+    one = np.uint64(1)
+    rm = np.uint64(r - 1 if r > 0 else 0)
+    ur = np.uint64(r)
+    rp = np.uint64(r + 1 if r < H - 1 else H - 1)
+    usl = np.uint64(sl)
+    ul = np.uint64(xa - 1 if xa > 0 else 0)
+    ua = np.uint64(xa)
+    ub = np.uint64(xb)
+    vp = np.int32(img[rm, ul]) + 2 * np.int32(img[ur, ul]) + np.int32(img[rp, ul])
+    vc = np.int32(img[rm, ua]) + 2 * np.int32(img[ur, ua]) + np.int32(img[rp, ua])
+    m = np.int32(0)
+    for x in range(ua, ub):
+        xn = x + one
+        vn = np.int32(img[rm, xn]) + 2 * np.int32(img[ur, xn]) + np.int32(img[rp, xn])
+        b = vp + 2 * vc + vn
+        brow[usl, x] = b
+        m = max(m, b)
+        vp = vc
+        vc = vn
+    ue = np.uint64(xb + 1 if xb < W - 1 else W - 1)
+    vn = np.int32(img[rm, ue]) + 2 * np.int32(img[ur, ue]) + np.int32(img[rp, ue])
+    b = vp + 2 * vc + vn
+    brow[usl, ub] = b
+    return max(m, b)
 
 
 @njit(cache=True)
@@ -838,6 +853,19 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     vid0 = int(params[8])
     # 16 * (lowest background + threshold), floored: an exact integer pre-test of B16
     thr16min = int(math.floor(16.0 * (params[9] + thr)))
+    # candidates need B16 > thr16; with a scalar background that is the whole threshold test
+    # (thr16 is the exact integer bound of the float test ``B16 / 16 - bg > thr``)
+    scalar_bg = bg.shape[0] == 1
+    thr16 = thr16min
+    if scalar_bg:
+        b0 = bg[0, 0]
+        t = thr16min
+        while t / 16.0 - b0 > thr:
+            t -= 1
+        while not t / 16.0 - b0 > thr:
+            t += 1
+        thr16 = t - 1
+    one = np.uint64(1)
     vid = vid0
     K = out.shape[0]
     KW = np.uint64(((127 - rt) if 0 <= rt < 127 else 0) * 0x0101010101010101)
@@ -847,6 +875,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     nruns = np.zeros(3, np.int32)
     spans = np.empty((3 * maxruns, 2), np.int32)
     brow = np.empty((3, W), np.int32)
+    cand = np.empty(W, np.int64)
     stack = np.empty((MAX_PLATEAU, 2), np.int32)
     f = np.empty((3, 3))
     a3 = np.empty((3, 3))
@@ -862,13 +891,23 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     accw = acc8.view(np.uint64)
     hotw = np.empty(nw, np.int64)
     nhot = 0
-    for r in range(H + 1):
+    r = -1
+    while r < H:
+        r += 1
         # scan row r (hot runs), then test the candidates of row y = r - 1
         if r < H:
             if use_words:
                 if r % STRIP_ROWS == 0:
-                    nhot = _strip_hot_words(img, r, min(r + STRIP_ROWS, H), KW, acc8, accw,
-                                            hotw)
+                    r1 = min(r + STRIP_ROWS, H)
+                    nhot = _strip_hot_words(img, r, r1, KW, acc8, accw, hotw)
+                    if nhot == 0 and nruns[(r + 2) % 3] == 0 and nruns[(r + 1) % 3] == 0:
+                        # a cold strip after two cold rows: rows r - 2 .. r1 - 1 have no runs,
+                        # so rows r - 1 .. r1 - 2 have no candidates
+                        nruns[0] = 0
+                        nruns[1] = 0
+                        nruns[2] = 0
+                        r = r1 - 1
+                        continue
                 nruns[r % 3] = _scan_row_words(words, r, KW, hotw, nhot, runs, r % 3)
             else:
                 nruns[r % 3] = _scan_row(img[r], words, r, use_words, rt, KW, runs, r % 3, W)
@@ -924,18 +963,22 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
             xb = min(spans[k, 1], W - 2)
             if xa > xb:
                 continue
-            _B_span(img, brow, 1, y, xa - 1, xb + 1, H, W)
-            # cheap span test: nothing above the lowest threshold -> no dot in this span
-            m = brow[1, xa]
-            for x in range(xa, xb + 1):
-                m = max(m, brow[1, x])
-            if m <= thr16min:
+            # blurred span (one column more each side for the row-neighbour test); nothing above
+            # the lowest threshold -> no dot in it
+            if _B_span(img, brow, 1, y, xa - 1, xb + 1, H, W) <= thr16min:
                 continue
-            for x in range(xa, xb + 1):
+            # candidates (above the threshold, not below their row neighbours), listed without
+            # a branch per pixel (those were mispredicted about half the time)
+            nc = 0
+            for ux in range(np.uint64(xa), np.uint64(xb + 1)):
+                c16 = brow[1, ux]
+                ok = (c16 > thr16) & (c16 >= brow[1, ux - one]) & (c16 >= brow[1, ux + one])
+                cand[nc] = ux
+                nc += ok
+            for kc in range(nc):
+                x = cand[kc]
                 v16 = brow[1, x]
-                if v16 <= thr16min or not v16 / 16.0 - _bg_at(bg, y, x) > thr:
-                    continue
-                if not (v16 >= brow[1, x - 1] and v16 >= brow[1, x + 1]):
+                if not scalar_bg and not v16 / 16.0 - bg[y, x] > thr:
                     continue
                 # the other rows on demand, vertical neighbours first: on a spot's flank the
                 # neighbour towards the centre is greater, so most rows stop after one blur
