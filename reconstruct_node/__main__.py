@@ -30,7 +30,8 @@ POLL_MS = 2
 class ReconstructNode:
     """Everything the node does, without sockets: feed payloads, get payloads back."""
 
-    def __init__(self, cfg, calibration, src: str = "reconstruct", async_init: bool = False):
+    def __init__(self, cfg, calibration, src: str = "reconstruct", async_init: bool = False,
+                 prepare_ahead: bool = True):
         import numpy as np
 
         from .correspond import MatchRules
@@ -69,6 +70,8 @@ class ReconstructNode:
         self.lost = 0
         self.skipped = 0  # stale frames drained when behind (counted in dropped)
         self.max_backlog = max(1, int(getattr(sec, "max_backlog", 4)))
+        self.prepare_ahead = prepare_ahead
+        self.prepare_cpu_ns = 0  # CPU of the 2-D work done ahead (status: prepare_cpu_s)
         # latency breakdown of the last frames (ms), every part of newest capture -> sent:
         #   capture_to_arrival  newest capture t_ns -> the frame's last message read by the loop
         #   read_wait           of that: how long the loop had been busy (not waiting on its
@@ -117,8 +120,25 @@ class ReconstructNode:
             return
         self.asm.add(msg, now_ns, busy_ns)
 
+    def _prepare(self) -> None:
+        """When the loop is about to wait (every message read, every ready frame done) and the
+        next frame waits for cameras, do its 2-D part for those in (in camera order,
+        :meth:`LiveReconstructor.prepare`): off the critical path of its last camera.  Only
+        the frame right after the last released one (no earlier frame can come first)."""
+        asm = self.asm
+        k = asm.next_index
+        slot = asm.pending.get(k) if k is not None else None
+        if slot is None or len(slot["msgs"]) == len(asm.cam_ids):
+            return  # nothing, or complete: the step is due now anyway
+        if self.rec.prepared_frame not in (None, k):
+            return
+        c0 = time.thread_time_ns()
+        self.rec.prepare(k, {c: m["dots"] for c, m in slot["msgs"].items()})
+        self.prepare_cpu_ns += time.thread_time_ns() - c0
+
     def step(self, now_ns: int | None = None, send=None) -> list[tuple[str, bytes, int]]:
-        """Process every releasable frame: ``[(topic, payload, latency_ns), ...]``.
+        """Process every releasable frame: ``[(topic, payload, latency_ns), ...]``; then, when
+        the next frame still waits for cameras, prepare the 2-D part of those in.
 
         With ``send(topic, payload)`` each frame's markers go out as soon as they are encoded,
         not after the later frames of a backlog (the loop passes its publisher's send).
@@ -129,21 +149,25 @@ class ReconstructNode:
         now = clock()
         out = []
         ready = self.asm.ready(now)
+        skip = set()
         if len(ready) > self.max_backlog:
             # far behind (machine overloaded): drain the queue instead of accumulating
             # latency — only the newest max_backlog frames are reconstructed, the
-            # stale ones are counted as skipped (status: dropped)
+            # stale ones are counted as skipped (status: dropped); a frame whose cameras
+            # were prepared is stepped (its 2-D segments already have it)
+            first = 1 if ready[0][0] == self.rec.prepared_frame else 0
             n_skip = len(ready) - self.max_backlog
-            self.skipped += n_skip
-            for k, _ in ready[:n_skip]:
-                self.asm.arrival_ns.pop(k, None)
-            ready = ready[n_skip:]
-            if self.last_frame is not None:
-                # frames missing before the skipped ones are lost; the skipped are not
-                self.lost += max(0, ready[0][0] - self.last_frame - 1 - n_skip)
-            self.last_frame = ready[0][0] - 1
+            skip = {k for k, _ in ready[first:first + n_skip]}
         timing = self.timing
         for k, msgs in ready:
+            # frames no camera delivered are lost; the skipped are counted apart
+            if self.last_frame is not None and k > self.last_frame + 1:
+                self.lost += k - self.last_frame - 1
+            self.last_frame = k
+            if k in skip:
+                self.skipped += 1
+                self.asm.arrival_ns.pop(k, None)
+                continue
             t0 = clock()
             c0 = time.thread_time_ns()
             uv = {c: m["dots"] for c, m in msgs.items()}
@@ -156,9 +180,6 @@ class ReconstructNode:
             fr = self.rec.step(k, uv, dt, t_ns)
             c1 = time.thread_time_ns()
             t1 = clock()
-            if self.last_frame is not None and k > self.last_frame + 1:
-                self.lost += k - self.last_frame - 1
-            self.last_frame = k
             pub_ns = clock()
             topic_ = markers_topic(self.studio)
             payload = markers_payload(fr, self.src, self.seq, pub_ns)
@@ -179,6 +200,8 @@ class ReconstructNode:
                 timing["publish"].append((t2 - t1) * 1e-6)
                 timing["in_node"].append((t2 - last) * 1e-6)
             out.append((topic_, payload, pub_ns - t_ns))
+        if self.prepare_ahead:
+            self._prepare()
         return out
 
 
@@ -271,6 +294,7 @@ def main(argv: list[str] | None = None) -> int:
                             "incomplete": node.asm.counters["incomplete"],
                             "late": node.asm.counters["late"], "lost": node.lost,
                             "skipped": node.skipped, **node.breakdown(),
+                            "prepare_cpu_s": round(node.prepare_cpu_ns * 1e-9, 3),
                             "initial_labelling": [e["event"] for e in
                                                   node.rec.labeller.state.events
                                                   if e["event"].startswith("initial")][-5:]}

@@ -227,6 +227,8 @@ class LiveReconstructor:
         self._job = None  # (frame, tids, xyz, confirmed, future) of the running search
         self._merged_since: dict[int, int] = {}  # gone -> keep, while a job runs
         self._poor = 0  # frames in a row with most points unlabelled (async_init recovery)
+        self._ahead: dict[int, tuple] = {}  # camera index -> (uv, sids, xy, d), prepare()
+        self._ahead_frame: int | None = None
         if async_init:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
@@ -323,6 +325,36 @@ class LiveReconstructor:
             return
         st.events[-1]["applied_frame"] = int(t)
 
+    def _camera_part(self, c: int, uv, t: int):
+        """The 2-D part of a step for camera c: its segments, rays, and the table rows."""
+        uv = np.zeros((0, 2)) if uv is None else np.asarray(uv, float).reshape(len(uv), -1)[:, :2]
+        s = self.trackers[c].step(uv)
+        xy, d = rays_of(self.cameras[c], uv)
+        self.table.add(t, c, s, xy, d)
+        return s, xy, d
+
+    def prepare(self, frame: int, uv_by_cam: dict) -> int:
+        """Do the 2-D part of the next :meth:`step` (of ``frame``) ahead, while the node waits
+        for the frame's other cameras: for the cameras in ``uv_by_cam``, in camera order and
+        only as far as it goes unbroken (camera c after 0..c-1: segment ids and table order
+        stay those of :meth:`step`, so the output is identical).  The caller must then step
+        ``frame`` next, with the same arrays for these cameras.  Returns how many cameras
+        are done."""
+        if self._ahead and self._ahead_frame != frame:
+            raise RuntimeError(f"frame {self._ahead_frame} is prepared, not {frame}")
+        self._ahead_frame = frame
+        c = len(self._ahead)
+        while c < len(self.cameras) and self.cameras[c].id in uv_by_cam:
+            uv = uv_by_cam[self.cameras[c].id]
+            self._ahead[c] = (uv, *self._camera_part(c, uv, self.t + 1))
+            c += 1
+        return c
+
+    @property
+    def prepared_frame(self) -> int | None:
+        """The frame whose cameras :meth:`prepare` did (some of), None when none."""
+        return self._ahead_frame if self._ahead else None
+
     def step(self, frame: int, uv_by_cam: dict, dt_frames=None, t_ns: int = 0) -> LiveFrame:
         """Reconstruct one studio frame.
 
@@ -340,16 +372,24 @@ class LiveReconstructor:
         """
         self.t += 1
         t = self.t
+        ahead = self._ahead
+        if ahead and self._ahead_frame != frame:
+            raise RuntimeError(f"cameras of frame {self._ahead_frame} were prepared, "
+                               f"frame {frame} stepped")
         sids, xys, ds = [], [], []
         for c, cam in enumerate(self.cameras):
             uv = uv_by_cam.get(cam.id)
-            uv = np.zeros((0, 2)) if uv is None else np.asarray(uv, float).reshape(len(uv), -1)[:, :2]
-            s = self.trackers[c].step(uv)
-            xy, d = rays_of(cam, uv)
-            self.table.add(t, c, s, xy, d)
+            if c in ahead:
+                done_uv, s, xy, d = ahead[c]
+                if uv is not done_uv:
+                    raise RuntimeError(f"camera {cam.id} of frame {frame} was prepared with "
+                                       "other dots")
+            else:
+                s, xy, d = self._camera_part(c, uv, t)
             sids.append(s)
             xys.append(xy)
             ds.append(d)
+        ahead.clear()
         if self.interpolate and dt_frames is not None:
             xys, ds = shift_to_studio_time(self.table, sids, xys, ds, self.cameras, dt_frames, t)
         fr = self.grouper.step(t, sids, xys, ds)

@@ -492,3 +492,46 @@ def test_soak_studio_is_the_demo_writer(tmp_path):
     assert cfg.cameras[0].source == "sim:builtin:walk?seconds=12&seed=7&cameras=4&epoch_ns=123"
     assert cfg.reconstruct.publish == "tcp://127.0.0.1:7100"
     assert cfg.reconstruct.calibration == str(d / "cal.toml")
+
+
+def test_cameras_prepared_ahead_give_the_same_output():
+    """The 2-D part done ahead for the cameras already in (while the frame waits for the
+    others) gives byte-identical markers, whatever the cameras' arrival order, with frames a
+    camera dropped and a burst that makes the node skip."""
+    cams = _rig(4)
+    frames, _ = project_dots(cams, _walk(3.0), noise_px=0.1, seed=2)
+    msgs = _dots_msgs(cams, frames, trigger=True)
+    rng = np.random.default_rng(4)
+    order = []
+    C = len(cams)
+    for k in range(len(frames)):
+        per = msgs[k * C:(k + 1) * C]
+        per = [per[i] for i in rng.permutation(C)]
+        if k % 17 == 5:
+            per = per[1:]  # a camera dropped this frame at the source
+        order.append(per)
+    outs = {}
+    done = []
+    for ahead in (True, False):
+        node = ReconstructNode(_cfg(cams, max_backlog=5), Calibration(cams), prepare_ahead=ahead)
+        real = node.rec.prepare
+
+        def counting(*a, _real=real):
+            n = _real(*a)
+            done.append(n)
+            return n
+
+        node.rec.prepare = counting
+        got = []
+        for k, per in enumerate(order):
+            burst = 100 <= k < 110  # frames 100-109 arrive at once: some are skipped
+            for c, t_ns, p in per:
+                node.feed(f"dots/{cams[c].id}", p, t_ns)
+                if not burst:
+                    got += [pl for _, pl, _ in node.step(t_ns + 1000)]
+        got += [pl for _, pl, _ in node.step(msgs[-1][1] + 10**9)]
+        outs[ahead] = (got, node.skipped, node.lost)
+    assert outs[True][1] > 0 and outs[True][1:] == outs[False][1:]
+    assert len(outs[True][0]) == len(outs[False][0]) > 150
+    assert outs[True][0] == outs[False][0]
+    assert sum(n > 0 for n in done) > 100  # prepare did cameras on most frames
