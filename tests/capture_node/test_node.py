@@ -467,3 +467,41 @@ def test_node_bad_realtime_priority_exits_2(tmp_path):
                          f"images:{tmp_path}/*.png", "--realtime", "200"],
                         capture_output=True, text=True, timeout=60)
     assert cp.returncode == 2 and "--realtime 200: expected a priority 1-99" in cp.stderr
+
+
+def test_frame_sender_sends_what_publisher_sends(endpoint):
+    """The loop's direct send: the same two-part messages as Publisher.send, small (copied)
+    and large (zero-copy) payloads, counted; the fallback for a socket of another kind."""
+    from capture_node.__main__ import frame_sender
+    from common.transport import Publisher, Subscriber
+
+    ep = endpoint()
+    pub = Publisher(ep)
+    sub = Subscriber([ep], [""])
+    try:
+        send = frame_sender(pub)
+        assert send != pub.send
+        small, big = b"\x01\x02" * 100, bytes(range(256)) * 1024  # 200 B, 256 kB
+        deadline = time.monotonic() + 10
+        got = None
+        while got is None and time.monotonic() < deadline:  # slow joiner
+            send("dots/c1", small)
+            got = sub.recv(100)
+        assert got == ("dots/c1", small)
+        while sub.recv(100) is not None:
+            pass
+        n0 = pub.sent
+        for tp, payload in (("dots/c1", small), ("frame/c1", big), ("dots/c1", b"")):
+            send(tp, payload)
+            pub.send(tp, payload)
+            assert sub.recv(2000) == sub.recv(2000) == (tp, payload)
+        assert pub.sent == n0 + 6
+    finally:
+        sub.close()
+        pub.close()
+
+    class Fake:
+        sock = object()
+        send = object()
+
+    assert frame_sender(Fake) is Fake.send
