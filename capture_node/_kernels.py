@@ -833,8 +833,10 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     bg : (H, W) or (1, 1) float64 background in DN
     mask : (H, W) uint8, 0 = ignore; used when ``use_mask``
     params : float64 [thr, raw_thr, estimator, max_width, max_elong, read_var, gain, max_dots,
-        vid, min_bg]; ``min_bg`` the lowest background level; ``vid`` the last plateau flood id used (``visit`` stamps above it are this call's)
-    visit : (H, W) int32 plateau flood stamps, owned by the caller, never cleared
+        vid, min_bg, vid_limit]; ``min_bg`` the lowest background level; ``vid`` the last
+        plateau flood id used (``visit`` stamps above it are this call's; updated here);
+        ``visit`` is cleared (and ``vid`` restarts at 0) when ``vid`` reaches ``vid_limit``
+    visit : (H, W) int32 plateau flood stamps, owned by the caller
     out : (K, 4) float64 rows u, v, peak, key (storage; more maxima are counted, not stored)
 
     Returns
@@ -851,6 +853,9 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     read_var = params[5]
     gain = params[6]
     vid0 = int(params[8])
+    if vid0 >= params[10]:  # before the stamps could overflow int32
+        visit[:, :] = 0
+        vid0 = 0
     # 16 * (lowest background + threshold), floored: an exact integer pre-test of B16
     thr16min = int(math.floor(16.0 * (params[9] + thr)))
     # candidates need B16 > thr16; with a scalar background that is the whole threshold test
@@ -1050,6 +1055,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                 npend += 1
     n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width,
                              max_elong, read_var, gain, blk, f, a3, scr, H, W)
+    params[8] = vid
     return n_found, n_rej, vid
 
 
@@ -1110,10 +1116,10 @@ def _brightest(out, n, k):
 def detect_select(img, words, use_words, bg, mask, use_mask, params, visit, out):
     """:func:`detect_frame`, then the ``max_dots`` brightest in raster order as (N, 3) float32.
 
-    Returns (dots, overflow, rejected, found, vid).
+    Returns (dots, overflow, rejected, found); ``params[8]`` gets the last flood id used.
     """
     max_dots = int(params[7])
-    n, rej, vid = detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out)
+    n, rej, _ = detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out)
     stored = min(n, out.shape[0])
     # rows are found in raster order; (hand-written sorts here: numba's np.sort / np.argsort
     # were about a third of the cold compilation time)
@@ -1138,7 +1144,7 @@ def detect_select(img, words, use_words, bg, mask, use_mask, params, visit, out)
         dots[i, 0] = rows[r, 0]
         dots[i, 1] = rows[r, 1]
         dots[i, 2] = rows[r, 2]
-    return dots, n - keep_n, rej, n, vid
+    return dots, n - keep_n, rej, n
 
 
 @njit(cache=True)

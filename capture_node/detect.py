@@ -200,11 +200,12 @@ class Detector:
         shape = (self.height, self.width)
         self._visit = np.zeros(shape, np.int32)
         self._out = np.zeros((max(_STORE_FACTOR * self.max_dots, 1024), 4), np.float64)
-        self._params = np.zeros(10, np.float64)
+        self._params = np.zeros(11, np.float64)
         self._params[2:8] = (ESTIMATORS[estimator], self.max_width_px, self.max_elongation,
                              self.read_var, self.gain, self.max_dots)
-        # visit stamps: at most 2 W H per call; cleared before they could overflow int32
-        self._vid_limit = 2**31 - 2 * self.width * self.height
+        # visit stamps: at most 2 W H per call; the kernel clears them before they could
+        # overflow int32
+        self._params[10] = 2**31 - 2 * self.width * self.height
         self._shape = (self.height, self.width)
         self._word_path = self.width % 8 == 0
         self._frames = 0
@@ -236,19 +237,29 @@ class Detector:
         p[1] = math.floor(self.background_level + self.threshold_level)
         p[9] = self.background_level
 
-    def _run(self, key, *args):
-        """``detect_select(*args)``; numba's typed entry point of the frame's type ``key`` is
-        kept, so that the argument types are resolved once per frame type, not on every call."""
-        fn = self._entry.get(key)
-        if fn is not None:
-            return fn(*args)
-        k = self._k.detect_select
-        res = k(*args)  # compiles (or loads from the cache) this specialisation
-        if hasattr(k, "overloads"):  # not with NUMBA_DISABLE_JIT
-            from numba import typeof
+    def _entry_point(self, key, args):
+        """numba's typed entry point of ``detect_select`` for frames of dtype number ``key``.
 
-            self._entry[key] = k.overloads[tuple(typeof(a) for a in args)].entry_point
-        return res
+        The frame and its word view are typed read-only and unaligned: a writeable or read-only
+        (replayed) frame, aligned or not, is then one specialisation per dtype (each costs ~20 s
+        of cold numba compilation), and numba's argument type dispatch runs once per dtype.  A
+        read-only, unaligned array type only promises less: the entry point takes any array of
+        that dtype and dimension (the kernel never writes to the frame)."""
+        k = self._k.detect_select
+        if not hasattr(k, "overloads"):  # NUMBA_DISABLE_JIT
+            return k
+        from numba import typeof, types
+
+        tys = [typeof(a) for a in args]
+        for i in (0, 1):
+            t = tys[i]
+            tys[i] = types.Array(t.dtype, t.ndim, t.layout, readonly=True, aligned=False)
+        sig = tuple(tys)
+        if sig not in k.overloads:
+            k.compile(sig)  # or loads it from numba's cache
+        fn = k.overloads[sig].entry_point
+        self._entry[key] = fn
+        return fn
 
     def _update_background(self, frame):
         bg, sigma = estimate_background(frame)
@@ -278,24 +289,21 @@ class Detector:
             fl = frame.flags
             dt = frame.dtype
         dt = dt.num
-        key = (dt, fl.writeable, fl.aligned)
         if self._frames % BACKGROUND_EVERY == 0 and (self._auto_bg or self._auto_thr):
             self._update_background(frame)
             self._set_levels()
         self._frames += 1
         p = self._params
-        if p[8] >= self._vid_limit:
-            self._visit[:] = 0
-            p[8] = 0
         if dt == _U8.num and self._word_path:
-            dots, over, rej, n, vid = self._run(
-                key, frame, frame.view(_U64), True, self._bg, self._mask, self._use_mask, p,
-                self._visit, self._out)
+            args = (frame, frame.view(_U64), True, self._bg, self._mask, self._use_mask, p,
+                    self._visit, self._out)
         else:
-            dots, over, rej, n, vid = self._run(
-                key, frame, self._nowords, False, self._bg, self._mask, self._use_mask, p,
-                self._visit, self._out)
-        p[8] = vid
+            args = (frame, self._nowords, False, self._bg, self._mask, self._use_mask, p,
+                    self._visit, self._out)
+        fn = self._entry.get(dt)
+        if fn is None:
+            fn = self._entry_point(dt, args)
+        dots, over, rej, n = fn(*args)
         self.overflow = over
         self.last_rejected = rej
         self.last_found = n

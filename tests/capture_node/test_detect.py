@@ -187,7 +187,7 @@ def test_strip_word_path_matches_reference(thr):
 
 
 def test_frame_types_alternate_on_one_detector():
-    """The typed entry point kept per frame type: uint8 / uint16, writeable / read-only frames
+    """The typed entry point kept per frame dtype: uint8 / uint16, writeable / read-only frames
     (replayed frames are read-only) and non-contiguous views on one detector all match the
     reference; a byte-swapped frame is refused."""
     rng = np.random.default_rng(8)
@@ -197,10 +197,9 @@ def test_frame_types_alternate_on_one_detector():
     for dtype in (np.uint8, np.uint16, np.uint8):
         img = _random_frame(rng, (H, W), 8, dtype, plateaus=False)
         frames.append(img)
-        if dtype == np.uint8:  # (a read-only uint16 frame would be one more numba compilation)
-            ro = img.copy()
-            ro.flags.writeable = False
-            frames.append(ro)
+        ro = img.copy()  # (read-only frames share the writeable ones' compiled kernel)
+        ro.flags.writeable = False
+        frames.append(ro)
         wide = np.zeros((H, 2 * W), dtype)
         wide[:, ::2] = img
         frames.append(wide[:, ::2])  # not contiguous
@@ -232,3 +231,51 @@ def test_warm_up_on_a_blank_frame_does_not_stand_as_the_background():
     assert warm.last_rejected == fresh.last_rejected < 5
     assert len(got) == len(want) == 12
     np.testing.assert_array_equal(got, want)
+
+
+def test_writeable_read_only_and_unaligned_frames_share_one_specialisation():
+    """The frame is typed read-only and unaligned for numba: writeable, read-only (replayed)
+    and unaligned uint8 frames run the same compiled kernel (each specialisation costs ~20 s of
+    cold compilation) and give the same dots."""
+    from capture_node import _kernels
+
+    rng = np.random.default_rng(21)
+    H, W = 60, 80
+    img = _random_frame(rng, (H, W), 8, np.uint8, plateaus=False)
+    ro = img.copy()
+    ro.flags.writeable = False
+    buf = np.zeros(H * W + 1, np.uint8)[1:]  # data one byte past an aligned allocation
+    un = buf.reshape(H, W)
+    un[:] = img
+    assert not un.view(np.uint64).flags.aligned
+    d = Detector(W, H, threshold=20.0, background=8.0)
+    got = [d.detect(f) for f in (img, ro, un)]
+    ref = detect_reference(img, 20.0, 8.0)
+    assert len(ref) >= 6
+    for g in got:
+        np.testing.assert_array_equal(g, got[0])
+        np.testing.assert_allclose(g, ref, atol=2e-4)
+    assert len(d._entry) == 1
+    k = _kernels.detect_select
+    if hasattr(k, "overloads"):  # not with NUMBA_DISABLE_JIT
+        u8 = [sig for sig in k.overloads if sig[0].dtype.name == "uint8"]
+        assert len(u8) == 1 and not u8[0][0].mutable and not u8[0][0].aligned
+
+
+def test_visit_stamps_cleared_before_they_overflow():
+    """The plateau flood stamps are cleared by the kernel when the flood id reaches its limit
+    (stale stamps from earlier frames would otherwise hide this frame's plateaus)."""
+    rng = np.random.default_rng(4)
+    H, W = 60, 80
+    d = Detector(W, H, threshold=6.0, background=8.0, estimator="logparabola", max_dots=4096)
+    d._params[10] = 5  # a limit a few frames reach (two plateau floods a frame at least)
+    cleared = 0
+    for i in range(6):
+        img = _random_frame(rng, (H, W), 8, np.uint8)
+        img[5:9, 5:9] = 250  # a saturated plateau: one flood a frame at least
+        before = d._params[8]
+        got = d.detect(img)
+        ref = detect_reference(img, 6.0, 8.0, estimator="logparabola", max_dots=4096)
+        np.testing.assert_allclose(got, ref, atol=1e-5)
+        cleared += d._params[8] < before
+    assert cleared >= 1
