@@ -135,6 +135,12 @@ class Subscriber(_Closing):
         self.poller = zmq.Poller()
         self.poller.register(self.sock, zmq.POLLIN)
 
+    def pending(self) -> bool:
+        """True when a message is already queued for :meth:`recv` (``ZMQ_EVENTS``), without
+        receiving it: a loop learns whether it will wait for the next message or whether
+        that one came while it was busy."""
+        return bool(self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN)
+
     def recv(self, timeout_ms: float = 100) -> tuple[str, bytes] | None:
         """Next ``(topic, payload)`` or None after ``timeout_ms``.
 

@@ -259,16 +259,17 @@ def main(argv: list[str] | None = None) -> int:
     idle_ns = time.time_ns()  # when the loop was last waiting on its socket
     try:
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
-            t_poll = time.time_ns()
+            # nothing queued yet: the loop waits for the next message (it is idle until it
+            # comes); queued: it came while the loop was busy, since idle_ns at most
+            waits = not sub.pending()
             try:
                 got = sub.recv(POLL_MS)
             except MessageError as e:
                 hb.reject(e)
                 log.warning("rejected a message: %s", e)
                 got = None
-            now = time.time_ns()
-            if got is None or now - t_poll > 20_000:  # the poll waited: the loop was idle
-                idle_ns = now
+            if waits or got is None:
+                idle_ns = time.time_ns()
             while got is not None:
                 topic_, payload = got
                 try:

@@ -59,6 +59,20 @@ def test_pub_sub_topic_filter(endpoint):
         assert pub.sent >= 40
 
 
+def test_subscriber_pending_tells_a_queued_message_without_taking_it(endpoint):
+    ep = endpoint()
+    with Publisher(ep) as pub, Subscriber([ep], ("dots/",)) as sub:
+        assert joined(pub, sub, "dots/probe")
+        assert not sub.pending()
+        pub.send("dots/cam1", b"a")
+        t_end = time.monotonic() + 5
+        while not sub.pending() and time.monotonic() < t_end:
+            time.sleep(0.001)
+        assert sub.pending() and sub.pending()  # asking does not consume it
+        assert sub.recv(100) == ("dots/cam1", b"a")
+        assert not sub.pending()
+
+
 def test_subscriber_to_several_publishers(endpoint):
     eps = [endpoint(), endpoint()]
     pubs = [Publisher(e) for e in eps]
