@@ -28,7 +28,9 @@ the same label.  Labelling therefore decides, for each thread, which of the
   over the next-best label;
 * **left/right swaps**: each frame every L/R pair present is tested against
   its swap; a swap that fits better by ``swap_factor`` for ``swap_frames``
-  consecutive frames is repaired;
+  consecutive frames is repaired; a pair with only one label present is tested
+  the same way against the free mirror label (``mirror_relabel``: a thread
+  that took the wrong side while the other side's marker is hidden);
 * offline, labelling runs forwards and backwards from the first labelled
   frame.
 
@@ -100,6 +102,11 @@ class LabelRules:
     mirror_max_cost: float = 6.0
     init_confirm: int = 5
     init_agree: int = 12  # threads both labellings must label alike
+    # a thread whose L/R mirror label is free (no present thread has it) is tested against
+    # it with the swap tests: relabelled when it fits the mirror label (established: seen in
+    # min_samples frames, cost below max_cost) swap_factor times better, swap_frames tests
+    # in a row
+    mirror_relabel: bool = True
 
 
 def _d(a, b):
@@ -479,6 +486,8 @@ class Labeller:
         self.state = state or LabelState()
         self.start_pose = start_pose
         self._swap_run = np.zeros(len(LR_PAIRS), int)
+        self._mirror_run = np.zeros(len(LR_PAIRS), int)  # per pair: tests in a row
+        self._mirror_of = None  # the state the runs are of (the live node may replace it)
         self._last_try = None
         self._pending = None  # (frame, {thread: label}) of a labelling with gaps to confirm
         self._last_try_full = None
@@ -648,12 +657,16 @@ class Labeller:
                               "thread": int(tids[new[i]]), "cost": float(c)})
 
     def _swaps(self, t: int, tids: np.ndarray, lab: np.ndarray, fr: "_FrameCache") -> None:
-        """Left/right swaps: each L/R pair present against its swap (all pairs at once)."""
+        """Left/right swaps: each L/R pair present against its swap (all pairs at once); with
+        ``mirror_relabel``, each pair with one label present against the free mirror label
+        (:meth:`_mirror_test`), in the same batch of cost queries."""
         r = self.rules
         st = self.state
         pos = np.full(M, -1)
         ok = lab >= 0
         pos[lab[ok]] = np.flatnonzero(ok)
+        mq = self._mirror_queries(pos) if r.mirror_relabel else None
+        mc = None  # the mirror queries' costs, valid while no swap was repaired
         k0 = 0
         while k0 < len(LR_PAIRS):
             ks = [k for k in range(k0, len(LR_PAIRS))
@@ -662,15 +675,22 @@ class Labeller:
                 if k not in ks:
                     self._swap_run[k] = 0
             if not ks:
-                return
+                break
             ab = _LR[ks]  # (n, 2) labels
             pp = pos[ab]  # (n, 2) points
             kn = np.flatnonzero(lab >= 0)
             excl = (kn[None] == pp[:, :1]) | (kn[None] == pp[:, 1:])  # (n, K)
             # queries 2i (label a) and 2i+1 (label b) of pair i, each over the pair's 2 points
-            c, _ = fr.costs(np.repeat(pp, 2, axis=0), ab.reshape(-1), kn,
-                            np.repeat(excl, 2, axis=0), lab)
-            c = c.reshape(len(ks), 2, 2)  # [pair, label a|b, point a|b]
+            pts, cand, ex = np.repeat(pp, 2, axis=0), ab.reshape(-1), np.repeat(excl, 2, axis=0)
+            if mq is not None and k0 == 0:  # the mirror queries ride along (point twice)
+                mp, mcand, mex = self._mirror_batch(mq, kn)
+                pts = np.concatenate([pts, np.repeat(mp, 2)[:, None].repeat(2, axis=1)])
+                cand = np.concatenate([cand, mcand])
+                ex = np.concatenate([ex, mex])
+            c, _ = fr.costs(pts, cand, kn, ex, lab)
+            if mq is not None and k0 == 0:
+                mc = c[2 * len(ks):, 0].reshape(-1, 2)
+            c = c[:2 * len(ks)].reshape(len(ks), 2, 2)  # [pair, label a|b, point a|b]
             cur = c[:, 0, 0] + c[:, 1, 1]
             swp = c[:, 1, 0] + c[:, 0, 1]
             k0 = len(LR_PAIRS)
@@ -688,9 +708,76 @@ class Labeller:
                     self._swap_run[k] = 0
                     st.events.append({"frame": int(t), "event": "swap",
                                       "labels": [MARKERS[a], MARKERS[b]]})
-                    # the later pairs are tested against the repaired labels
+                    # the later pairs (and the mirror tests) are tested against the repaired
+                    # labels
                     k0 = k + 1
+                    mc = None
                     break
+        if mq is not None and len(mq[0]):
+            if mc is None:
+                mp, mcand, mex = self._mirror_batch(mq, np.flatnonzero(lab >= 0))
+                mc = fr.costs(mp[:, None].repeat(2, axis=0), mcand,
+                              np.flatnonzero(lab >= 0), mex, lab)[0][:, 0].reshape(-1, 2)
+            self._mirror_test(t, tids, lab, mq, mc)
+
+    def _mirror_queries(self, pos: np.ndarray):
+        """The L/R pairs with one label present whose mirror label is established:
+        (pairs, present labels, mirror labels, points)."""
+        r = self.rules
+        st = self.state
+        if self._mirror_of is not st:
+            self._mirror_run[:] = 0
+            self._mirror_of = st
+        one = (pos[_LR[:, 0]] >= 0) != (pos[_LR[:, 1]] >= 0)
+        self._mirror_run[~one] = 0
+        ks, xs, ys = [], [], []
+        for k in np.flatnonzero(one).tolist():
+            a, b = LR_PAIRS[k]
+            x, y = (a, b) if pos[a] >= 0 else (b, a)
+            if st.n[y, y] < r.min_samples:
+                self._mirror_run[k] = 0
+                continue
+            ks.append(k)
+            xs.append(x)
+            ys.append(y)
+        return ks, xs, ys, pos[np.array(xs, dtype=np.int64)]
+
+    @staticmethod
+    def _mirror_batch(mq, kn):
+        """Cost queries of the mirror tests: point i as its label (2i), as the mirror (2i+1);
+        the point itself is no partner."""
+        ks, xs, ys, p = mq
+        cand = np.column_stack([xs, ys]).reshape(-1) if ks else np.zeros(0, np.int64)
+        excl = np.repeat(kn[None] == p[:, None], 2, axis=0)
+        return p, cand.astype(np.int64), excl
+
+    def _mirror_test(self, t: int, tids: np.ndarray, lab: np.ndarray, mq, mc) -> None:
+        """L/R pairs with one label present: its thread against the free mirror label.
+
+        The swap test needs both labels present; a thread labelled with the wrong side
+        while its true label is free (that marker's own thread occluded or ended) would
+        keep it.  Here its cost as its label (``mc[i, 0]``) is compared with its cost as
+        the mirror label (``mc[i, 1]``; partners: the other labelled points), if that
+        label is established (labelled in ``min_samples`` frames: its own statistics
+        say where it belongs).
+        """
+        r = self.rules
+        st = self.state
+        ks, xs, ys, p = mq
+        for i, k in enumerate(ks):
+            cur, alt = mc[i]
+            if np.isfinite(cur) and alt < r.max_cost and alt * r.swap_factor < cur:
+                self._mirror_run[k] += 1
+            else:
+                self._mirror_run[k] = 0
+            if self._mirror_run[k] >= r.swap_frames:
+                u = int(tids[p[i]])
+                st.label_of[u] = ys[i]
+                lab[p[i]] = ys[i]
+                self._mirror_run[k] = 0
+                st.events.append({"frame": int(t), "event": "mirror", "thread": u,
+                                  "labels": [MARKERS[xs[i]], MARKERS[ys[i]]],
+                                  "cost": float(cur), "mirror_cost": float(alt)})
 
     def _accumulate(self, lab: np.ndarray, fr: "_FrameCache") -> None:
         """The distance statistics of the frame's labelled points."""

@@ -225,8 +225,9 @@ def _scenario(seed, T=170):
             xyz = np.concatenate([xyz, walk[t][rng.integers(M, size=2)] + 0.15])
             tids = np.concatenate([tids, [nxt, nxt + 1]])
             nxt += 2
+        truth = np.concatenate([present, np.full(len(tids) - len(present), -1)])
         perm = rng.permutation(len(tids))
-        out.append((tids[perm], xyz[perm]))
+        out.append((tids[perm], xyz[perm], truth[perm]))
     return out
 
 
@@ -235,11 +236,12 @@ def test_step_identical_to_the_reference_step(seed):
     """Labels, events (costs included) and statistics as the per-candidate step's, on
     dropouts, new threads, extra points, a late marker, forced swaps and duplicates."""
     frames = _scenario(seed)
-    a = Labeller(LabelRules())
-    b = Labeller(LabelRules())
+    rules = LabelRules(mirror_relabel=False)  # not in the reference (tested below)
+    a = Labeller(rules)
+    b = Labeller(rules)
     rng = np.random.default_rng(100 + seed)
     started = False
-    for t, (tids, xyz) in enumerate(frames):
+    for t, (tids, xyz, _) in enumerate(frames):
         if not a.state.initialized:
             la = a.step(t, tids, xyz)
             lb = b.step(t, tids, xyz)
@@ -270,3 +272,42 @@ def test_step_identical_to_the_reference_step(seed):
     for x, y in ((a.state.n, b.state.n), (a.state.s1, b.state.s1), (a.state.s2, b.state.s2)):
         assert np.array_equal(x, y)
     assert a.state.label_of == b.state.label_of
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_wrong_side_label_with_its_mirror_free_is_repaired(on):
+    """The knee thread labelled RKNE while RKNE's own marker is hidden (LKNE free): the
+    mirror test relabels it LKNE; without it (the swap test needs both labels) it stays."""
+    walk = synthetic_walk(3.0) + np.random.default_rng(3).normal(0, 0.002, (180, M, 3))
+    lab = Labeller(LabelRules(mirror_relabel=on))
+    tids = np.arange(M)
+    for t in range(60):  # statistics from correctly labelled frames
+        assert (lab.step(t, tids, walk[t]) == np.arange(M)).all() or t == 0
+    lk_, rk = MARKERS.index("LKNE"), MARKERS.index("RKNE")
+    keep = np.array([i for i in range(M) if i != rk])  # the right knee is hidden
+    lab.state.label_of[lk_] = rk  # and the left knee's thread took its label
+    for t in range(60, 80):
+        out = lab.step(t, tids[keep], walk[t][keep])
+    ev = [e for e in lab.state.events if e["event"] == "mirror"]
+    if on:
+        assert out[list(keep).index(lk_)] == lk_ and lab.state.label_of[lk_] == lk_
+        assert len(ev) == 1 and ev[0]["labels"] == ["RKNE", "LKNE"] and ev[0]["frame"] < 70
+    else:
+        assert out[list(keep).index(lk_)] == rk and not ev
+
+
+@pytest.mark.parametrize("seed", (0, 2, 4))
+def test_mirror_test_leaves_right_labels_alone(seed):
+    """Dropouts (one side of a pair often absent), new threads, extra points: no relabel to
+    the mirror, every label given is the right one, the same labels as without the test."""
+    on, off = Labeller(LabelRules()), Labeller(LabelRules(mirror_relabel=False))
+    wrong = given = tested = 0
+    for t, (tids, xyz, truth) in enumerate(_scenario(seed)):
+        out = on.step(t, tids, xyz)
+        assert np.array_equal(out, off.step(t, tids, xyz))
+        given += int((out >= 0).sum())
+        wrong += int(((out >= 0) & (out != truth)).sum())
+        tested += int(on._mirror_run.size and t % 2 == 0 and any(
+            (L in out) != (m in out) for L, m in LR_PAIRS))
+    assert given > 2000 and wrong == 0 and tested > 30
+    assert not [e for e in on.state.events if e["event"] == "mirror"]
