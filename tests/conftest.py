@@ -19,6 +19,10 @@ shared_data
 wait_until
     ``wait_until(predicate, timeout=10, interval=0.05, what="...")`` polls until
     ``predicate()`` is truthy, failing the test after ``timeout`` seconds.
+node_kernels
+    Session fixture for tests that start several node processes at once: compiles (or loads
+    from numba's on-disk cache) the kernels the capture and reconstruct nodes warm up, once,
+    in the pytest process, so that the nodes load them instead of each compiling its own copy.
 """
 from __future__ import annotations
 
@@ -150,3 +154,20 @@ def make_studio(tmp_path, free_port):
         return p
 
     return make
+
+
+@pytest.fixture(scope="session")
+def node_kernels():
+    """The capture node's detector specialisation (the one its start-up warm-up uses: uint8,
+    writeable, aligned) and the reconstruct node's kernels, in numba's cache before a test
+    starts nodes.  On a cold cache (fresh clone, CI) nodes started together would each compile
+    their own copy, at once: about 40 s of CPU per capture node for ``detect_select`` (measured
+    on the 2-core CI machine), which a short live window does not survive.  In the full suite
+    the kernel tests have compiled these already, and this costs well under a second."""
+    import numpy as np
+
+    from capture_node.detect import Detector
+    from reconstruct_node._kernels import warm_up
+
+    Detector(64, 48).detect(np.zeros((48, 64), np.uint8))
+    warm_up()

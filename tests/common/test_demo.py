@@ -6,7 +6,7 @@ import pytest
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-def test_demo_runs_every_stage_and_writes_the_report(run_cli, tmp_path):
+def test_demo_runs_every_stage_and_writes_the_report(node_kernels, run_cli, tmp_path):
     out = tmp_path / "demo"
     cp = run_cli("demo", "--seconds", 5, "--wand-seconds", 10, "--out", out,
                  "--json", tmp_path / "summary.json", timeout=540, check=False)
