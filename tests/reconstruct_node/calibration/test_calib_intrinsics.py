@@ -91,18 +91,30 @@ def _real_views(board):
 @pytest.mark.shared_data
 @pytest.mark.skipif(not REAL.is_dir(), reason=f"real chessboard images absent ({REAL})")
 @pytest.mark.parametrize("model", ["full"])
-def test_real_chessboard_rms_matches_opencv(model):
+def test_real_chessboard_rms_matches_opencv(model, monkeypatch):
     board = I.parse_board("chessboard:9x6:1.0")
     views = _real_views(board)
     assert len(views) == 13
+    # calibrate_intrinsics' first fit is the plain LM on every view: kept from its own call
+    # rather than run twice (one LM on these 13 views is ~5 s of CPU)
+    fits = []
+    fit = I.fit_intrinsics
+
+    def recorded_fit(uv, obj, size, model="full"):
+        out = fit(uv, obj, size, model)
+        fits.append((len(uv), out))
+        return out
+
+    monkeypatch.setattr(I, "fit_intrinsics", recorded_fit)
+    r = I.calibrate_intrinsics(views, (640, 480), "left", model)
     # every view, no rejection: our LM vs cv2.calibrateCamera on the same detections
-    intr, _, res = I.fit_intrinsics([v[1] for v in views], [v[2] for v in views], (640, 480), model)
+    n_views, (intr, _, res) = fits[0]
+    assert n_views == 13
     ours = I._rms(res)
     ref = I.opencv_rms([v[1] for v in views], [v[2] for v in views], (640, 480), model)
     assert abs(ours - ref) <= 0.1 * ref, (ours, ref)
     assert ours < 0.6
     # with rejection: the bad view goes and the fit is no worse than OpenCV's on what is kept
-    r = I.calibrate_intrinsics(views, (640, 480), "left", model)
     assert r.rms_px <= ours and r.rms_px <= 1.1 * r.opencv_rms_px
     assert abs(r.camera.fx - 536) < 8 and abs(r.camera.cx - 342) < 8
 
