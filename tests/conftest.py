@@ -168,6 +168,8 @@ def node_kernels():
 
     from capture_node.detect import Detector
     from reconstruct_node._kernels import warm_up
+    from reconstruct_node._label_kernels import warm_up as warm_up_labelling
 
     Detector(64, 48).detect(np.zeros((48, 64), np.uint8))
     warm_up()
+    warm_up_labelling()  # the node's Labeller loads these at start-up
