@@ -291,6 +291,17 @@ def warm_up() -> None:
     lone_ray_distances(c3, np.zeros(1, np.int64), D[0], np.ones((1, 3)))
     match_dots_nb(np.zeros((1, 2)), np.ones(1, np.bool_), np.zeros((2, 2)), 1.5, 6.0, 2.0, 6.0,
                   True)
+    drop_outliers_nb(P, xy, m, X, np.ones(2), 0.6)
+    gather_candidates(2, 1, np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
+                      np.zeros((1, 2)), np.zeros((1, 3)))
+    attach_choices(c3, np.zeros(1, np.int64), D[0], np.ones((1, 3)), m, 0.007, 0.01)
+    track_step_nb(np.zeros(1, np.int64), np.zeros((1, 3, 2)), np.ones(1, np.int64),
+                  np.zeros((2, 2)), 1, True, 1.5, 6.0, 2.0, 6.0, True)
+    two_ray_error_matrix(np.zeros(3), np.eye(3), np.ones(3), np.eye(3))
+    safe_pairs_nb(np.ones((2, 2)), 0.003, 0.01)
+    residual_support(m, np.ones((2, 1)))
+    triple_candidates(P, c3, np.zeros(1, np.int64), np.zeros((1, 2)), D[0], 0.01)
+    any_pair_within(np.ones((2, 3)), 0.01)
 
 
 @njit(cache=True, error_model="numpy")
@@ -505,3 +516,488 @@ def match_dots_nb(pred_px, has_vel, uv_px, near_px, near_pos_px, second_px, seco
         if ok[s] and claims[j[s]] == 1:
             out[s] = j[s]
     return out
+
+
+# -- the grouper's candidate solve: B.28, Gauss-Newton, one disagreeing ray left out -----------
+@njit(cache=True, error_model="numpy")
+def _reproj_px(P, xy, X, f, c, n):
+    """Reprojection error (undistorted pixels) of point ``X (3,)`` in camera c, observation n."""
+    p0 = P[c, 0, 0] * X[0] + P[c, 0, 1] * X[1] + P[c, 0, 2] * X[2] + P[c, 0, 3]
+    p1 = P[c, 1, 0] * X[0] + P[c, 1, 1] * X[1] + P[c, 1, 2] * X[2] + P[c, 1, 3]
+    p2 = P[c, 2, 0] * X[0] + P[c, 2, 1] * X[1] + P[c, 2, 2] * X[2] + P[c, 2, 3]
+    du = p0 / p2 - xy[c, n, 0]
+    dv = p1 / p2 - xy[c, n, 1]
+    return np.sqrt(du * du + dv * dv) * f[c]
+
+
+@njit(cache=True, error_model="numpy")
+def drop_outliers_nb(P, xy, mask, X, f, outlier_px):
+    """Kernel of the grouper's outlier rule (reference :func:`drop_outliers_ref`).
+
+    For every point with >= 3 rays whose worst reprojection error exceeds half of
+    ``outlier_px``: leave that ray out (B.28 + Gauss-Newton on the others); when the
+    left-out ray is then off by more than ``outlier_px`` and 5 times the RMS of the
+    others, the point without it replaces ``X``.  Returns ``(X', n_replaced)``.
+    ``mask (C, N)`` are the rays used, ``f (C,)`` pixels per normalized unit.
+    """
+    C, N = xy.shape[0], xy.shape[1]
+    out = X.copy()
+    w2 = f * f
+    m2 = np.zeros((C, 1), np.bool_)
+    xy1 = np.empty((C, 1, 2))
+    nbad = 0
+    for n in range(N):
+        k = 0
+        for c in range(C):
+            if mask[c, n]:
+                k += 1
+        if k < 3:
+            continue
+        emax = -np.inf
+        worst = -1
+        best_nn = -1.0  # nanargmax(nan_to_num(e, nan=-1)): NaN counts as -1
+        for c in range(C):
+            if not mask[c, n]:
+                continue
+            e = _reproj_px(P, xy, X[n], f, c, n)
+            if e == e and e > emax:
+                emax = e
+            v = e if e == e else -1.0
+            if worst < 0 or v > best_nn:
+                best_nn = v
+                worst = c
+        if not emax > 0.5 * outlier_px:
+            continue
+        for c in range(C):
+            m2[c, 0] = mask[c, n] and c != worst
+            xy1[c, 0, 0] = xy[c, n, 0]
+            xy1[c, 0, 1] = xy[c, n, 1]
+        ok = np.empty((C, 1), np.bool_)
+        for c in range(C):
+            ok[c, 0] = m2[c, 0] and np.isfinite(xy1[c, 0, 0]) and np.isfinite(xy1[c, 0, 1])
+        Xo = triangulate_nview_nb(P, xy1, ok)
+        Xo = refine_nview_nb(P, xy1, Xo, m2, w2, 3)
+        e_out = _reproj_px(P, xy1, Xo[0], f, worst, 0)
+        s = 0.0
+        cnt = 0
+        for c in range(C):
+            if m2[c, 0]:
+                eo = _reproj_px(P, xy1, Xo[0], f, c, 0)
+                if eo == eo:
+                    s += eo * eo
+                    cnt += 1
+        rest = np.sqrt(s / cnt) if cnt > 0 else np.nan
+        if e_out > outlier_px and e_out > 5 * rest:
+            out[n, 0] = Xo[0, 0]
+            out[n, 1] = Xo[0, 1]
+            out[n, 2] = Xo[0, 2]
+            nbad += 1
+    return out, nbad
+
+
+@njit(cache=True, error_model="numpy")
+def gather_candidates(C, P, cs, ps, ix, xy_all, d_all):
+    """The grouper's candidate arrays: ``X (C, P, 2)``, ``D (C, P, 3)`` (NaN where unseen) and
+    ``mask (C, P)`` (finite ``X``), ``held (C, P)`` (a member of that camera), member k being
+    camera ``cs[k]`` of candidate ``ps[k]``, dot row ``ix[k]`` of ``xy_all (N, 2)`` /
+    ``d_all (N, 3)``.  Reference: :func:`gather_candidates_ref`."""
+    X = np.full((C, P, 2), np.nan)
+    D = np.full((C, P, 3), np.nan)
+    held = np.zeros((C, P), np.bool_)
+    for k in range(cs.shape[0]):
+        c, p, i = cs[k], ps[k], ix[k]
+        held[c, p] = True
+        X[c, p, 0] = xy_all[i, 0]
+        X[c, p, 1] = xy_all[i, 1]
+        D[c, p, 0] = d_all[i, 0]
+        D[c, p, 1] = d_all[i, 1]
+        D[c, p, 2] = d_all[i, 2]
+    mask = np.zeros((C, P), np.bool_)
+    for c in range(C):
+        for p in range(P):
+            mask[c, p] = np.isfinite(X[c, p, 0])
+    return X, D, mask, held
+
+
+def gather_candidates_ref(C, P, cs, ps, ix, xy_all, d_all):
+    """numpy reference of :func:`gather_candidates` (the grouper's former fancy assignment)."""
+    X = np.full((C, P, 2), np.nan)
+    D = np.full((C, P, 3), np.nan)
+    held = np.zeros((C, P), bool)
+    if len(ix):
+        X[cs, ps] = xy_all[ix]
+        D[cs, ps] = d_all[ix]
+        held[cs, ps] = True
+    return X, D, np.isfinite(X[..., 0]), held
+
+
+@njit(cache=True, error_model="numpy")
+def attach_choices(centers, cams, D, xyz, held, match_error_m, ambiguity_m):
+    """Which lone rays may join which candidate (the grouper's attach step, before its
+    geometric and overlap tests); reference :func:`attach_choices_ref`.
+
+    ``cams (L,)``, ``D (L, 3)`` the lone rays, ``xyz (P, 3)`` the candidates (P >= 1),
+    ``held (C, P)`` whether a candidate already holds a ray of a camera (it cannot take
+    another).  Returns ``ok (L,)``, ``best (L,)`` (nearest candidate) and the distances
+    ``d (L, P)`` (``inf`` where held or NaN): ok when the nearest is within
+    ``match_error_m``, the second farther than ``ambiguity_m``, and no other lone ray of
+    that camera passes within ``ambiguity_m`` of the nearest.
+    """
+    L, P = D.shape[0], xyz.shape[0]
+    d = lone_ray_distances(centers, cams, D, xyz)
+    for i in range(L):
+        for p in range(P):
+            if held[cams[i], p]:
+                d[i, p] = np.inf
+    best = np.zeros(L, np.int64)
+    ok = np.zeros(L, np.bool_)
+    for i in range(L):
+        d1 = np.inf
+        d2 = np.inf
+        b = 0
+        for p in range(P):
+            v = d[i, p]
+            if v < d1:
+                d2 = d1
+                d1 = v
+                b = p
+            elif v < d2:
+                d2 = v
+        best[i] = b
+        ok[i] = d1 < match_error_m and d2 > ambiguity_m
+    out = ok.copy()
+    for i in range(L):
+        if not ok[i]:
+            continue
+        n = 0
+        for k in range(L):
+            if cams[k] == cams[i] and d[k, best[i]] < ambiguity_m:
+                n += 1
+        if n > 1:
+            out[i] = False
+    return out, best, d
+
+
+def attach_choices_ref(centers, cams, D, xyz, held, match_error_m, ambiguity_m):
+    """numpy reference of :func:`attach_choices` (the grouper's former inline code)."""
+    d = lone_ray_distances_ref(centers, cams, D, xyz)
+    d[held[cams]] = np.inf
+    if d.shape[1] >= 2:
+        part = np.partition(d, 1, axis=1)
+        d1, d2 = part[:, 0], part[:, 1]
+    else:
+        d1, d2 = d[:, 0], np.full(len(cams), np.inf)
+    best = d.argmin(axis=1)
+    ok = (d1 < match_error_m) & (d2 > ambiguity_m)
+    for i in np.flatnonzero(ok):
+        same = (cams == cams[i]) & (d[:, best[i]] < ambiguity_m)
+        if same.sum() > 1:
+            ok[i] = False
+    return ok, best, d
+
+
+@njit(cache=True, error_model="numpy")
+def track_step_nb(sid, hist, n, uv, next_id, accel, near_px, near_pos_px, second_px,
+                  second_pos_px, slow):
+    """One frame of :class:`reconstruct_node.segments.SegmentTracker` for finite dots.
+
+    ``sid (S,)``, ``hist (S, 3, 2)`` (last three positions, newest first), ``n (S,)`` (dots so
+    far, capped at 3) are the live segments, ``uv (N, 2)`` the new dots, ``next_id`` the first
+    free segment id.  Prediction (constant acceleration with ``accel`` for >= 3 dots, velocity
+    for 2, position for 1), :func:`match_dots_nb`, ids and the new state in dot order.
+    Returns ``(ids (N,), ended (S,) bool, hist' (N, 3, 2), n' (N,), new ids used)``.
+    Reference: ``SegmentTracker.step_ref``.
+    """
+    S, N = hist.shape[0], uv.shape[0]
+    pred = np.empty((S, 2))
+    has_vel = np.zeros(S, np.bool_)
+    for s in range(S):
+        for j in range(2):
+            h0, h1, h2 = hist[s, 0, j], hist[s, 1, j], hist[s, 2, j]
+            if accel and n[s] >= 3:
+                pred[s, j] = 3 * h0 - 3 * h1 + h2
+            elif n[s] >= 2:
+                pred[s, j] = 2 * h0 - h1
+            else:
+                pred[s, j] = h0
+        has_vel[s] = n[s] >= 2
+    m = match_dots_nb(pred, has_vel, uv, near_px, near_pos_px, second_px, second_pos_px, slow)
+    out = np.full(N, -1, np.int64)
+    ended = np.zeros(S, np.bool_)
+    hist2 = np.zeros((N, 3, 2))
+    n2 = np.ones(N, np.int64)
+    for s in range(S):
+        if m[s] >= 0:
+            k = m[s]
+            out[k] = sid[s]
+            hist2[k, 1, 0] = hist[s, 0, 0]
+            hist2[k, 1, 1] = hist[s, 0, 1]
+            hist2[k, 2, 0] = hist[s, 1, 0]
+            hist2[k, 2, 1] = hist[s, 1, 1]
+            n2[k] = min(n[s] + 1, 3)
+        else:
+            ended[s] = True
+    used = 0
+    for k in range(N):
+        if out[k] < 0:
+            out[k] = next_id + used
+            used += 1
+        hist2[k, 0, 0] = uv[k, 0]
+        hist2[k, 0, 1] = uv[k, 1]
+    return out, ended, hist2, n2, used
+
+
+@njit(cache=True, error_model="numpy")
+def two_ray_error_matrix(o1, d1, o2, d2):
+    """Half the distance (A, B) between rays ``o1 + s d1[a]`` and ``o2 + s d2[b]``
+    (``d1 (A, 3)``, ``d2 (B, 3)`` unit): kernel of
+    ``triangulate.two_ray_error(o1, d1[:, None], o2, d2[None])`` (the reference), the same
+    arithmetic as :func:`two_ray_error_stats`."""
+    A, B = d1.shape[0], d2.shape[0]
+    out = np.empty((A, B))
+    w0, w1, w2 = o2[0] - o1[0], o2[1] - o1[1], o2[2] - o1[2]
+    for i in range(A):
+        a0, a1, a2 = d1[i, 0], d1[i, 1], d1[i, 2]
+        for j in range(B):
+            b0, b1, b2 = d2[j, 0], d2[j, 1], d2[j, 2]
+            n0 = a1 * b2 - a2 * b1
+            n1 = a2 * b0 - a0 * b2
+            n2 = a0 * b1 - a1 * b0
+            nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            if nn > 1e-12:
+                e = abs(w0 * n0 + w1 * n1 + w2 * n2) / nn
+            else:
+                p = w0 * a0 + w1 * a1 + w2 * a2
+                q0, q1, q2 = w0 - p * a0, w1 - p * a1, w2 - p * a2
+                e = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+            out[i, j] = 0.5 * e
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def safe_pairs_nb(M, accept_m, ambiguity_m):
+    """Rows/columns ``(K, 2)`` of the error matrix ``M (A, B)`` whose row minimum (first
+    index) is below ``accept_m`` while every other entry of its row and column is above
+    ``ambiguity_m`` (the thesis's safe selection; NaN as numpy's ``argmin``/``min`` treat it).
+    Reference: ``Grouper._safe_pairs_ref``."""
+    A, B = M.shape[0], M.shape[1]
+    out = np.empty((A, 2), np.int64)
+    k = 0
+    for i in range(A):
+        j = 0
+        has_nan = False
+        for b in range(B):
+            v = M[i, b]
+            if v != v:
+                has_nan = True
+                j = b
+                break
+            if v < M[i, j]:
+                j = b
+        if has_nan or not M[i, j] < accept_m:
+            continue  # argmin is the first NaN: never below accept_m
+        row_bad = False
+        for b in range(B):
+            if b != j and M[i, b] <= ambiguity_m:
+                row_bad = True
+        col_nan = False
+        col_bad = False
+        for a in range(A):
+            if a != i:
+                v = M[a, j]
+                if v != v:
+                    col_nan = True
+                elif v <= ambiguity_m:
+                    col_bad = True
+        if row_bad or (col_bad and not col_nan):
+            continue
+        out[k, 0] = i
+        out[k, 1] = j
+        k += 1
+    return out[:k]
+
+
+@njit(cache=True, error_model="numpy")
+def residual_support(mask, dist):
+    """RMS ray distance ``(P,)`` over the rays ``mask (C, P)`` of ``dist (C, P)`` (NaN ones left
+    out, NaN with none) and the camera bitmask ``(P,)``; reference :func:`residual_support_ref`
+    (``nanmean`` / bit sum, the grouper's former inline code)."""
+    C, P = mask.shape[0], mask.shape[1]
+    res = np.empty(P)
+    sup = np.zeros(P, np.int64)
+    for p in range(P):
+        s = 0.0
+        n = 0
+        for c in range(C):
+            if mask[c, p]:
+                sup[p] += 1 << c
+                v = dist[c, p] * dist[c, p]
+                if v == v:
+                    s += v
+                    n += 1
+        res[p] = np.sqrt(s / n) if n > 0 else np.nan
+    return res, sup
+
+
+def residual_support_ref(mask, dist):
+    """numpy reference of :func:`residual_support`."""
+    C = mask.shape[0]
+    with np.errstate(invalid="ignore"):
+        res = np.sqrt(np.nanmean(np.where(mask, dist, np.nan) ** 2, axis=0))
+    return res, (mask * (1 << np.arange(C))[:, None]).sum(axis=0).astype(np.int64)
+
+
+@njit(cache=True, error_model="numpy")
+def _ray_dist(centers, c, d0, d1, d2, X):
+    v0, v1, v2 = X[0] - centers[c, 0], X[1] - centers[c, 1], X[2] - centers[c, 2]
+    s = v0 * d0 + v1 * d1 + v2 * d2
+    q0, q1, q2 = v0 - s * d0, v1 - s * d1, v2 - s * d2
+    return np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+
+
+@njit(cache=True, error_model="numpy")
+def _two_ray(centers, ca, da, cb, db):
+    w0, w1, w2 = (centers[cb, 0] - centers[ca, 0], centers[cb, 1] - centers[ca, 1],
+                  centers[cb, 2] - centers[ca, 2])
+    a0, a1, a2 = da[0], da[1], da[2]
+    b0, b1, b2 = db[0], db[1], db[2]
+    n0 = a1 * b2 - a2 * b1
+    n1 = a2 * b0 - a0 * b2
+    n2 = a0 * b1 - a1 * b0
+    nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    if nn > 1e-12:
+        e = abs(w0 * n0 + w1 * n1 + w2 * n2) / nn
+    else:
+        p = w0 * a0 + w1 * a1 + w2 * a2
+        q0, q1, q2 = w0 - p * a0, w1 - p * a1, w2 - p * a2
+        e = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+    return 0.5 * e
+
+
+@njit(cache=True, error_model="numpy")
+def triple_candidates(Rt, centers, cam, xy, D, ambiguity_m):
+    """Lone dots of three cameras whose rays meet (the grouper's triples step, before its
+    uniqueness rules); reference ``Grouper._triple_candidates_ref``.
+
+    ``cam (L,)`` (grouped by camera, cameras ascending), ``xy (L, 2)``, ``D (L, 3)``.  For every
+    three cameras ``ca < cb < cc``, every pair (i of ca, j of cb) whose two-ray error is below
+    ``ambiguity_m`` and every k of cc: the B.28 point of the three rays, kept when it lies in
+    front of the three cameras and within ``ambiguity_m`` of every ray.  Returns the dot
+    indices ``(K, 3)`` and the largest ray distance ``(K,)``, in that loop order.
+    """
+    L = cam.shape[0]
+    C = Rt.shape[0]
+    # a point within ambiguity_m of all three rays has every two of them within twice that
+    # (half-distance: two-ray error within it): the others are not triangulated (slack for
+    # rounding)
+    lim = ambiguity_m * (1 + 1e-6) + 1e-12
+    cap = 16
+    idx = np.empty((cap, 3), np.int64)
+    dms = np.empty(cap)
+    K = 0
+    xy1 = np.full((C, 1, 2), np.nan)
+    ok = np.zeros((C, 1), np.bool_)
+    for ca in range(C):
+        for cb in range(ca + 1, C):
+            for cc in range(cb + 1, C):
+                for i in range(L):
+                    if cam[i] != ca:
+                        continue
+                    for j in range(L):
+                        if cam[j] != cb:
+                            continue
+                        if not _two_ray(centers, ca, D[i], cb, D[j]) < ambiguity_m:
+                            continue
+                        for k in range(L):
+                            if cam[k] != cc:
+                                continue
+                            if _two_ray(centers, ca, D[i], cc, D[k]) >= lim \
+                                    or _two_ray(centers, cb, D[j], cc, D[k]) >= lim:
+                                continue
+                            xy1[:, :, :] = np.nan
+                            ok[:, :] = False
+                            for m, c in ((i, ca), (j, cb), (k, cc)):
+                                xy1[c, 0, 0] = xy[m, 0]
+                                xy1[c, 0, 1] = xy[m, 1]
+                                ok[c, 0] = np.isfinite(xy[m, 0]) and np.isfinite(xy[m, 1])
+                            X = triangulate_nview_nb(Rt, xy1, ok)[0]
+                            dm = np.nan
+                            front = True
+                            for m, c in ((i, ca), (j, cb), (k, cc)):
+                                e = _ray_dist(centers, c, D[m, 0], D[m, 1], D[m, 2], X)
+                                if e == e and not (e <= dm):
+                                    dm = e
+                                depth = Rt[c, 2, 0] * X[0] + Rt[c, 2, 1] * X[1] \
+                                    + Rt[c, 2, 2] * X[2] + Rt[c, 2, 3]
+                                if not depth > 0:
+                                    front = False
+                            if not (front and dm < ambiguity_m):
+                                continue
+                            if K == cap:
+                                cap *= 2
+                                idx2 = np.empty((cap, 3), np.int64)
+                                idx2[:K] = idx[:K]
+                                idx = idx2
+                                dms2 = np.empty(cap)
+                                dms2[:K] = dms[:K]
+                                dms = dms2
+                            idx[K, 0] = i
+                            idx[K, 1] = j
+                            idx[K, 2] = k
+                            dms[K] = dm
+                            K += 1
+    return idx[:K], dms[:K]
+
+
+def triple_candidates_ref(Rt, centers, cam, xy, D, ambiguity_m):
+    """numpy reference of :func:`triple_candidates` (the grouper's former inline loop: every
+    triple of a close pair and a third camera's dot triangulated)."""
+    import itertools
+
+    from .triangulate import point_ray_distance, triangulate_nview, two_ray_error
+
+    C = Rt.shape[0]
+    cams = sorted(set(cam.tolist()))
+    idx, dms = [], []
+    for ca, cb, cc in itertools.combinations(cams, 3):
+        A, B, Cc = (np.flatnonzero(cam == c) for c in (ca, cb, cc))
+        e = two_ray_error(centers[ca], D[A][:, None], centers[cb], D[B][None])
+        ij = np.argwhere(e < ambiguity_m)
+        if not len(ij):
+            continue
+        nc = len(Cc)
+        n = len(ij) * nc
+        xy_ = np.full((C, n, 2), np.nan)
+        dv = np.full((C, n, 3), np.nan)
+        xy_[ca] = np.repeat(xy[A[ij[:, 0]]], nc, axis=0)
+        xy_[cb] = np.repeat(xy[B[ij[:, 1]]], nc, axis=0)
+        xy_[cc] = np.tile(xy[Cc], (len(ij), 1))
+        dv[ca] = np.repeat(D[A[ij[:, 0]]], nc, axis=0)
+        dv[cb] = np.repeat(D[B[ij[:, 1]]], nc, axis=0)
+        dv[cc] = np.tile(D[Cc], (len(ij), 1))
+        X = triangulate_nview(Rt, xy_)
+        with np.errstate(invalid="ignore"):
+            dm = np.nanmax(point_ray_distance(centers[:, None, :], dv, X[None]), axis=0)
+            depth = np.einsum("cj,nj->cn", Rt[[ca, cb, cc], 2, :3], X) \
+                + Rt[[ca, cb, cc], 2, 3][:, None]
+            front = (depth > 0).all(axis=0)
+            for m in np.flatnonzero(front & (dm < ambiguity_m)):
+                i, j = ij[m // nc]
+                idx.append((A[i], B[j], Cc[m % nc]))
+                dms.append(dm[m])
+    return np.array(idx, np.int64).reshape(-1, 3), np.array(dms, float)
+
+
+@njit(cache=True, error_model="numpy")
+def any_pair_within(xyz, lim):
+    """Whether two of the points ``xyz (P, 3)`` are closer than ``lim`` (NaN never is):
+    the gate of the grouper's duplicate merge, whose numpy code runs only then."""
+    P = xyz.shape[0]
+    for i in range(P):
+        for j in range(i + 1, P):
+            d0 = xyz[i, 0] - xyz[j, 0]
+            d1 = xyz[i, 1] - xyz[j, 1]
+            d2 = xyz[i, 2] - xyz[j, 2]
+            if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < lim:
+                return True
+    return False

@@ -44,13 +44,14 @@ Letters: C cameras, P points reconstructed in a frame.
 """
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._kernels import (check_geometry, ghost_candidates, lone_ray_distances, refine_nview_nb,
-                       triangulate_nview_nb, two_ray_error_stats)
+from ._kernels import (any_pair_within, attach_choices, check_geometry, drop_outliers_nb,
+                       gather_candidates, ghost_candidates, lone_ray_distances, refine_nview_nb,
+                       residual_support, safe_pairs_nb, triangulate_nview_nb, triple_candidates,
+                       two_ray_error_matrix, two_ray_error_stats)
 from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
 
 
@@ -119,18 +120,25 @@ class SegmentTable:
         self.t0: dict[int, int] = {}
         self.dirs: dict[int, list] = {}
         self.xy: dict[int, list] = {}
-        self._arr: dict[int, tuple] = {}
+        self._arr: dict[int, np.ndarray] = {}
+        # rows of forgotten segments, freed a few per add() (freeing thousands of row views
+        # at once cost 3-5 ms in the frame that forgot them)
+        self._trash: list = []
 
     def add(self, t: int, cam: int, sids: np.ndarray, xy: np.ndarray, dirs: np.ndarray) -> None:
-        for k, s in enumerate(sids.tolist()):
-            if s not in self.t0:
+        D, XY = self.dirs, self.xy
+        for s, d, x in zip(sids.tolist(), dirs, xy):
+            ds = D.get(s)
+            if ds is None:
                 self.t0[s] = t
                 self.cam[s] = cam
-                self.dirs[s] = []
-                self.xy[s] = []
-            self.dirs[s].append(dirs[k])
-            self.xy[s].append(xy[k])
-            self._arr.pop(s, None)
+                D[s] = [d]
+                XY[s] = [x]
+            else:
+                ds.append(d)
+                XY[s].append(x)
+        if self._trash:
+            del self._trash[-1]
 
     def t1(self, s: int) -> int:
         """Last frame of segment ``s`` so far."""
@@ -138,18 +146,30 @@ class SegmentTable:
 
     def dir_window(self, s: int, a: int, b: int) -> np.ndarray:
         """Ray directions (b - a + 1, 3) of frames a..b (inclusive, within the segment)."""
-        arr = self._arr.get(s)
-        if arr is None:
-            arr = np.asarray(self.dirs[s])
-            self._arr[s] = arr
         t0 = self.t0[s]
+        arr = self._arr.get(s)
+        ds = self.dirs[s]
+        if arr is None or len(arr) != len(ds):  # none yet, or the segment grew since (live)
+            if 2 * (b - a + 1) < len(ds):
+                return np.asarray(ds[a - t0:b - t0 + 1])  # a short window of a long segment
+            arr = np.asarray(ds)
+            self._arr[s] = arr
         return arr[a - t0:b - t0 + 1]
 
-    def forget_before(self, t: int) -> None:
-        """Drop segments that ended before frame ``t`` (bounded memory live)."""
-        for s in [s for s in self.t0 if self.t1(s) < t]:
-            for d in (self.cam, self.t0, self.dirs, self.xy, self._arr):
+    def ended_before(self, t: int) -> list[int]:
+        """Segments whose last frame is before ``t``."""
+        D = self.dirs
+        return [s for s, a in self.t0.items() if a + len(D[s]) - 1 < t]
+
+    def forget_before(self, t: int, gone: list[int] | None = None) -> None:
+        """Drop segments that ended before frame ``t`` (bounded memory live); ``gone``:
+        :meth:`ended_before` of t when the caller has it already."""
+        trash = self._trash
+        for s in (self.ended_before(t) if gone is None else gone):
+            for d in (self.cam, self.t0, self._arr):
                 d.pop(s, None)
+            trash.append(self.dirs.pop(s, None))
+            trash.append(self.xy.pop(s, None))
 
 
 @dataclass
@@ -226,13 +246,19 @@ class Grouper:
         if pa and pb and not pa.isdisjoint(pb):
             return True  # both were 3-D points in one frame: different markers
         tab = self.table
+        T0, DS, CAM = tab.t0, tab.dirs, tab.cam  # t1(s) = t0 + len(dirs) - 1, inlined
         by_cam: dict[int, list] = {}
         for s in self.members[ta]:
-            by_cam.setdefault(tab.cam[s], []).append((tab.t0[s], tab.t1(s)))
+            a = T0[s]
+            by_cam.setdefault(CAM[s], []).append((a, a + len(DS[s]) - 1))
         for s in self.members[tb]:
-            for a, b in by_cam.get(tab.cam[s], ()):
-                if tab.t0[s] <= b and a <= tab.t1(s):
-                    return True
+            iv = by_cam.get(CAM[s])
+            if iv:
+                a0 = T0[s]
+                b0 = a0 + len(DS[s]) - 1
+                for a, b in iv:
+                    if a0 <= b and a <= b0:
+                        return True
         return False
 
     def _merge(self, ta: int, tb: int, merged: list) -> int:
@@ -243,9 +269,12 @@ class Grouper:
             self.thread_of[s] = keep
         self.members[keep] |= self.members.pop(gone)
         hg = self.history.pop(gone, None)
-        self._pred = None
-        if hg and (keep not in self.history or self.history[keep][-1][0] < hg[-1][0]):
+        keep_had = keep in self.history
+        replaced = bool(hg) and (not keep_had or self.history[keep][-1][0] < hg[-1][0])
+        if replaced:
             self.history[keep] = hg
+        if self._pred is not None and (hg is not None or replaced):
+            self._pred_merged(keep, gone, replaced, keep_had)
         pg = self.point_frames.pop(gone, None)
         if pg:
             self.point_frames.setdefault(keep, set()).update(pg)
@@ -266,9 +295,9 @@ class Grouper:
     def forget_before(self, t: int) -> None:
         """Drop segments ended before frame t, and thread state that only they held (live)."""
         tab = self.table
-        gone = [s for s in tab.t0 if tab.t1(s) < t]
+        gone = tab.ended_before(t)
         self._pred = None
-        tab.forget_before(t)
+        tab.forget_before(t, gone)
         for s in gone:
             tid = self.thread_of.pop(s, None)
             if tid is not None and tid in self.members:
@@ -297,12 +326,20 @@ class Grouper:
                                           self.centers[cb], tab.dir_window(sb, a, b))
         return float(emax), float(emean), b - a + 1
 
-    def _triangulate(self, xy: np.ndarray, mask: np.ndarray, refine: bool) -> np.ndarray:
-        X = _tri(self.Rt, xy, mask)
+    def _triangulate(self, xy: np.ndarray, mask: np.ndarray, refine: bool,
+                     X0: np.ndarray | None = None) -> np.ndarray:
+        """B.28 points of candidates ``xy (C, P, 2)`` (``X0``: already known), refined and
+        without outlier rays when ``refine``."""
+        X = _tri(self.Rt, xy, mask) if X0 is None else X0
         if refine:
             X = _refine(self.Rt, xy, X, mask, self.f)
             if self.rules.outlier_px > 0:
-                X = self._drop_outliers(xy, mask, X)
+                # kernel of :meth:`_drop_outliers` (the reference)
+                X, nbad = drop_outliers_nb(self.Rt, np.ascontiguousarray(xy, dtype=np.float64),
+                                           np.ascontiguousarray(mask, dtype=bool), X, self.f,
+                                           float(self.rules.outlier_px))
+                if nbad:
+                    self.counters["outliers"] = self.counters.get("outliers", 0) + int(nbad)
         return X
 
     def reprojection_px(self, xy: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -313,7 +350,9 @@ class Grouper:
         return np.linalg.norm(uv - xy, axis=2) * self.f[:, None]
 
     def _drop_outliers(self, xy, mask, X):
-        """Leave out, for this frame, a member that disagrees with the other (>= 2) rays.
+        """numpy reference of :func:`~reconstruct_node._kernels.drop_outliers_nb`.
+
+        Leave out, for this frame, a member that disagrees with the other (>= 2) rays.
 
         A dot merged with another marker's or displaced by a stray blob still
         belongs to its segment; it is only left out of this frame's estimate
@@ -366,19 +405,26 @@ class Grouper:
         self._cur_xy = xy
         # present dots: sid -> (cam, k)
         where: dict[int, tuple[int, int]] = {}
+        row: dict[int, int] = {}  # sid -> row in xy_all / d_all
+        thread_of = self.thread_of
+        base = 0
         for c in range(self.C):
             for k, s in enumerate(sids[c].tolist()):
                 where[s] = (c, k)
-                if s not in self.thread_of:
+                row[s] = base + k
+                if s not in thread_of:
                     self._new_thread(s)
+            base += len(sids[c])
         n_dots = len(where)
 
         def groups():
             g: dict[int, dict[int, int]] = {}
             for s, (c, k) in where.items():
-                tid = self.thread_of[s]
-                d = g.setdefault(tid, {})
-                if c in d:  # two segments of one camera in a thread at once: split
+                tid = thread_of[s]
+                d = g.get(tid)
+                if d is None:
+                    g[tid] = {c: s}
+                elif c in d:  # two segments of one camera in a thread at once: split
                     other = d[c]
                     young = s if self.table.t0[s] >= self.table.t0[other] else other
                     if young == other:
@@ -389,43 +435,61 @@ class Grouper:
                     d[c] = s
             return g
 
-        # every dot of the frame in one array (row off[c] + k): one fancy assignment per build
-        off = np.cumsum([0] + [len(a) for a in xy])
+        # every dot of the frame in one array (row[s]): one gather per build
         xy_all = np.concatenate([np.asarray(a, float).reshape(-1, 2) for a in xy])
         d_all = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a in dirs])
-        row = {s: int(off[c]) + k for s, (c, k) in where.items()}
+        # B.28 of the candidates triangulated so far this frame, by their dots' rows: a
+        # candidate unchanged since the last check is not triangulated again
+        tri_cache: dict[tuple, np.ndarray] = {}
 
-        def build(cands: list[dict[int, int]]):
-            P = len(cands)
-            X = np.full((self.C, P, 2), np.nan)
-            D = np.full((self.C, P, 3), np.nan)
-            cs, ps, ix = [], [], []
-            for p, d in enumerate(cands):
-                for c, s in d.items():
-                    cs.append(c)
-                    ps.append(p)
-                    ix.append(row[s])
-            if ix:
-                X[cs, ps] = xy_all[ix]
-                D[cs, ps] = d_all[ix]
-            return X, D
+        started = {s for s in where if self.table.t0[s] >= t - 3}  # segments started lately
+
+        def build(tids: list[int], g: dict):
+            """Candidate arrays X, D, mask of threads ``tids`` and which may have jumped."""
+            cs, ps, ix, recent, keys = [], [], [], [], []
+            for p, tid in enumerate(tids):
+                d = g[tid]
+                rows = [row[s] for s in d.values()]
+                cs += d
+                ps += [p] * len(rows)
+                ix += rows
+                keys.append(tuple(rows))
+                if tid in pred and not started.isdisjoint(d.values()):
+                    recent.append(p)  # only a recently joined ray is suspect
+            X, D, mask, held = gather_candidates(self.C, len(tids), np.array(cs, np.int64),
+                                                 np.array(ps, np.int64), np.array(ix, np.int64),
+                                                 xy_all, d_all)
+            self._held = held
+            # unrefined B.28 points: from the cache, the others triangulated now (per point, so
+            # the same numbers as triangulating all)
+            X0 = np.empty((len(tids), 3))
+            miss = []
+            for p, k in enumerate(keys):
+                v = tri_cache.get(k)
+                if v is None:
+                    miss.append(p)
+                else:
+                    X0[p] = v
+            if miss:
+                Xm = _tri(self.Rt, X[:, miss], mask[:, miss])
+                X0[miss] = Xm
+                for j, p in enumerate(miss):
+                    tri_cache[keys[p]] = Xm[j]
+            return X, D, mask, recent, X0
 
         def check(tids: list[int], g: dict, refine: bool):
             """Triangulate candidates, expelling bad members; returns (tids, X, D, xyz)."""
             for _ in range(3):
-                cands = [g[tid] for tid in tids]
-                X, D = build(cands)
-                mask = np.isfinite(X[..., 0])
-                xyz = self._triangulate(X, mask, refine)
+                X, D, mask, recent, X0 = build(tids, g)
+                xyz = self._triangulate(X, mask, refine, X0)
                 # ray-point distances (inf behind the camera) and the members too far
                 dist, bad = check_geometry(self.centers, self.Rt, D, xyz, mask, r.match_error_m)
                 badrow = bad.any(axis=0)
                 jump = np.zeros(len(tids), bool)
                 if r.jump_m > 0 and pred:
-                    for p, tid in enumerate(tids):
-                        q = pred.get(tid)
-                        if q is None or t - max(self.table.t0[s_] for s_ in g[tid].values()) > 3:
-                            continue  # only a recently joined ray is suspect
+                    for p in recent:
+                        tid = tids[p]
+                        q = pred[tid]
                         if not np.linalg.norm(xyz[p] - q) < r.jump_m:
                             jump[p] = True
                             if self.debug:
@@ -458,10 +522,8 @@ class Grouper:
                     if len(d) >= 2:
                         keep.append(tids[p])
                 tids = keep
-            cands = [g[tid] for tid in tids]
-            X, D = build(cands)
-            mask = np.isfinite(X[..., 0])
-            xyz = self._triangulate(X, mask, refine)
+            X, D, mask, _, X0 = build(tids, g)
+            xyz = self._triangulate(X, mask, refine, X0)
             dist = point_ray_distance(self.centers[:, None, :], D, xyz[None])
             return tids, X, D, xyz, dist
 
@@ -484,7 +546,7 @@ class Grouper:
             changed = False
             lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
             if lone and est:
-                changed |= self._attach(t, lone, where, dirs, g, est, xyz, merged)
+                changed |= self._attach(t, lone, where, dirs, g, est, xyz, self._held, merged)
             lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
             if rnd == 0 and len(lone) >= 2:
                 changed |= self._pair(t, lone, where, dirs, g, merged)
@@ -514,7 +576,8 @@ class Grouper:
             est = [tid for tid, d in g.items() if len(d) >= 2]
             est, X, D, xyz, _ = check(est, g, refine=False)
         # one marker reconstructed twice from disjoint camera sets: merge the two candidates
-        if len(est) >= 2:
+        if len(est) >= 2 and any_pair_within(np.ascontiguousarray(xyz, dtype=np.float64),
+                                             2 * r.match_error_m * (1 + 1e-9)):
             dd = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
             np.fill_diagonal(dd, np.inf)
             changed = False
@@ -549,11 +612,7 @@ class Grouper:
                 est = [tid for tid, d in g.items() if len(d) >= 2]
         est, X, D, xyz, dist = check(est, g, refine=r.refine)
         mask = np.isfinite(X[..., 0])
-        with np.errstate(invalid="ignore"):
-            res = np.sqrt(np.nanmean(np.where(mask, dist, np.nan) ** 2, axis=0)) if len(est) else \
-                np.zeros(0)
-        support = (mask * (1 << np.arange(self.C))[:, None]).sum(axis=0) if len(est) else \
-            np.zeros(0, int)
+        res, support = residual_support(mask, np.ascontiguousarray(dist, dtype=np.float64))
         n_lone = sum(1 for d_ in g.values() if len(d_) == 1)
         for tid in est:
             self.point_frames.setdefault(tid, set()).add(t)
@@ -585,28 +644,15 @@ class Grouper:
             freed = True
         return freed
 
-    def _attach(self, t, lone, where, dirs, g, est, xyz, merged):
+    def _attach(self, t, lone, where, dirs, g, est, xyz, held, merged):
         r = self.rules
         cams = np.array([where[s][0] for s in lone], dtype=np.int64)
         D = np.stack([dirs[where[s][0]][where[s][1]] for s in lone])  # (L, 3)
-        d = lone_ray_distances(self.centers, cams, D, np.ascontiguousarray(xyz, dtype=float))
-        # a candidate already holding a segment of that camera cannot take another
-        held = np.zeros((self.C, len(est)), bool)
-        for p, tid in enumerate(est):
-            held[list(g[tid]), p] = True
-        d[held[cams]] = np.inf
-        if d.shape[1] >= 2:
-            part = np.partition(d, 1, axis=1)
-            d1, d2 = part[:, 0], part[:, 1]
-        else:
-            d1, d2 = d[:, 0], np.full(len(lone), np.inf)
-        best = d.argmin(axis=1)
-        ok = (d1 < r.match_error_m) & (d2 > r.ambiguity_m)
-        # per candidate and camera: the only lone dot near it
-        for i in np.flatnonzero(ok):
-            same = (cams == cams[i]) & (d[:, best[i]] < r.ambiguity_m)
-            if same.sum() > 1:
-                ok[i] = False
+        # a candidate already holding a segment of that camera cannot take another (held: the
+        # members of the last check's candidates, which are est); per candidate and camera:
+        # the only lone dot near it
+        ok, best, d = attach_choices(self.centers, cams, D, np.ascontiguousarray(xyz, dtype=float),
+                                     held, r.match_error_m, r.ambiguity_m)
         # with the dot added, every ray must pass within attach_m of the new point
         cand = np.flatnonzero(ok)
         if len(cand) == 0:
@@ -655,11 +701,38 @@ class Grouper:
         self._pred = (t, tids, P)
         return tids, P
 
-    def _predicted(self, t: int) -> tuple[list[int], np.ndarray]:
+    def _pred_merged(self, keep: int, gone: int, replaced: bool, keep_had: bool) -> None:
+        """Bring the cached :meth:`predicted` up to date after ``gone`` merged into ``keep``:
+        the same rows, in the order of :attr:`history`, as computing them again."""
+        t, tids, P = self._pred
+        if gone in tids:
+            i = tids.index(gone)
+            tids = tids[:i] + tids[i + 1:]
+            P = np.delete(P, i, axis=0)
+        if replaced:
+            one, row = self._predicted(t, [(keep, self.history[keep])])
+            if keep in tids:
+                i = tids.index(keep)
+                if one:
+                    P = P.copy()
+                    P[i] = row[0]
+                else:
+                    tids = tids[:i] + tids[i + 1:]
+                    P = np.delete(P, i, axis=0)
+            elif one:
+                if keep_had:  # keep joins the predicted threads somewhere in history's order
+                    self._pred = None
+                    return
+                tids = tids + one  # history[keep] was added last
+                P = np.concatenate([P, row])
+        self._pred = (t, tids, P)
+
+    def _predicted(self, t: int, items=None) -> tuple[list[int], np.ndarray]:
         """Constant-acceleration extrapolation (velocity only with 2 consecutive points, the
-        last point with 1), all threads at once (same arithmetic as one by one)."""
+        last point with 1), all threads at once (same arithmetic as one by one); ``items``:
+        (thread, history) pairs, default all of :attr:`history`."""
         tids, x2, x1, x0, k, c1, c2 = [], [], [], [], [], [], []
-        for tid, h in self.history.items():
+        for tid, h in (self.history.items() if items is None else items):
             t2 = h[-1][0]
             if t2 >= t or t - t2 > 2:
                 continue
@@ -772,42 +845,18 @@ class Grouper:
             return False
         found = []  # (max ray distance, (sa, sb, sc))
         loose = []
-        for ca, cb, cc in itertools.combinations(cams, 3):
-            A, B, Cc = by_cam[ca], by_cam[cb], by_cam[cc]
-            DA = np.stack([dirs[ca][where[s][1]] for s in A])
-            DB = np.stack([dirs[cb][where[s][1]] for s in B])
-            e = two_ray_error(self.centers[ca], DA[:, None], self.centers[cb], DB[None])
-            ij = np.argwhere(e < r.ambiguity_m)
-            if not len(ij):
-                continue
-            nc = len(Cc)
-            n = len(ij) * nc
-            xy_ = np.full((self.C, n, 2), np.nan)
-            dv = np.full((self.C, n, 3), np.nan)
-            # candidate m = q * nc + k: pair ij[q] of cameras ca, cb with lone dot k of cc
-            ka = np.array([where[s_][1] for s_ in A])[ij[:, 0]]
-            kb = np.array([where[s_][1] for s_ in B])[ij[:, 1]]
-            kc = np.array([where[s_][1] for s_ in Cc])
-            xy_[ca] = np.repeat(self._cur_xy[ca][ka], nc, axis=0)
-            xy_[cb] = np.repeat(self._cur_xy[cb][kb], nc, axis=0)
-            xy_[cc] = np.tile(self._cur_xy[cc][kc], (len(ij), 1))
-            dv[ca] = np.repeat(dirs[ca][ka], nc, axis=0)
-            dv[cb] = np.repeat(dirs[cb][kb], nc, axis=0)
-            dv[cc] = np.tile(dirs[cc][kc], (len(ij), 1))
-
-            def tri_of(m, ij=ij, A=A, B=B, Cc=Cc, nc=nc):
-                i, j = ij[m // nc]
-                return (A[i], B[j], Cc[m % nc])
-            X = _tri(self.Rt, xy_)
-            dm = np.nanmax(point_ray_distance(self.centers[:, None, :], dv, X[None]), axis=0)
-            depth = np.einsum("cj,nj->cn", self.Rt[[ca, cb, cc], 2, :3], X) \
-                + self.Rt[[ca, cb, cc], 2, 3][:, None]
-            front = (depth > 0).all(axis=0)
-            for m in np.flatnonzero(front & (dm < r.ambiguity_m)):
-                tr = tri_of(int(m))
-                loose.append(tr)
-                if dm[m] < r.attach_m:
-                    found.append((float(dm[m]), tr))
+        # every three cameras' close lone rays (kernel; numpy reference triple_candidates_ref)
+        order = [s for c in cams for s in by_cam[c]]
+        cam_o = np.array([where[s][0] for s in order], np.int64)
+        k_o = [where[s][1] for s in order]
+        xy_o = np.stack([self._cur_xy[c][k] for c, k in zip(cam_o.tolist(), k_o)])
+        d_o = np.stack([dirs[c][k] for c, k in zip(cam_o.tolist(), k_o)])
+        idx, dms = triple_candidates(self.Rt, self.centers, cam_o, xy_o, d_o, r.ambiguity_m)
+        for (i, j, k), dm in zip(idx.tolist(), dms.tolist()):
+            tr = (order[i], order[j], order[k])
+            loose.append(tr)
+            if dm < r.attach_m:
+                found.append((dm, tr))
         if not found:
             return False
         # a dot is ambiguous when its loose triples pair it with two different dots of one
@@ -855,8 +904,7 @@ class Grouper:
                     continue
                 DA = np.stack([dirs[ca][where[s][1]] for s in A])
                 DB = np.stack([dirs[cb][where[s][1]] for s in B])
-                e1 = two_ray_error(self.centers[ca], DA[:, None, :], self.centers[cb],
-                                   DB[None, :, :])
+                e1 = two_ray_error_matrix(self.centers[ca], DA, self.centers[cb], DB)
                 mean = np.full(e1.shape, np.inf)
                 for i, j in zip(*np.nonzero(e1 < r.match_error_m)):
                     key = (A[i], B[j])
@@ -886,7 +934,17 @@ class Grouper:
         return linked
 
     def _safe_pairs(self, M: np.ndarray) -> list[tuple[int, int]]:
-        """Rows/columns of error matrix M whose best is < accept_m and second > ambiguity_m."""
+        """Rows/columns of error matrix M whose best is < accept_m and second > ambiguity_m
+        (kernel :func:`~reconstruct_node._kernels.safe_pairs_nb`; reference
+        :meth:`_safe_pairs_ref`)."""
+        if M.size == 0:
+            return []
+        ij = safe_pairs_nb(np.ascontiguousarray(M, dtype=np.float64), float(self.rules.accept_m),
+                           float(self.rules.ambiguity_m))
+        return [(int(i), int(j)) for i, j in ij]
+
+    def _safe_pairs_ref(self, M: np.ndarray) -> list[tuple[int, int]]:
+        """numpy reference of :meth:`_safe_pairs`."""
         r = self.rules
         out = []
         if M.size == 0:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import match_dots_nb
+from ._kernels import match_dots_nb, track_step_nb
 
 
 @dataclass(frozen=True)
@@ -148,6 +148,23 @@ class SegmentTracker:
 
     def step(self, uv_px: np.ndarray) -> np.ndarray:
         """Segment ids (N,) of this frame's dots ``uv_px (N, 2)``."""
+        uv = np.ascontiguousarray(np.asarray(uv_px, float).reshape(-1, 2))
+        if len(uv) and len(self.sid) and np.isfinite(uv).all() \
+                and np.isfinite(self.hist).all():
+            # the whole step in one numba kernel (numpy's per-call overhead on these small
+            # arrays was most of the tracking cost); step_ref stays the reference
+            r = self.rules
+            out, ended, hist, n, used = track_step_nb(
+                self.sid, self.hist, self.n, uv, self._ids[0], bool(r.accel), r.near_px,
+                r.near_pos_px, r.second_px, r.second_pos_px, bool(r.slow))
+            self.ended = self.sid[ended].tolist()
+            self._ids[0] += int(used)
+            self.sid, self.hist, self.n = out.copy(), hist, n
+            return out
+        return self.step_ref(uv)
+
+    def step_ref(self, uv_px: np.ndarray) -> np.ndarray:
+        """numpy reference of :meth:`step` (and its path for non-finite or empty input)."""
         uv = np.asarray(uv_px, float).reshape(-1, 2)
         N = len(uv)
         pred, has_vel = self.predict()

@@ -172,3 +172,212 @@ def test_match_dots_kernel_matches_reference():
                                              SegmentRules()),
                                   match_dots_ref(np.array([[1.0, 1.2]]), np.array([True]), uv,
                                                  SegmentRules()))
+
+
+def test_drop_outliers_kernel_matches_reference():
+    from reconstruct_node._kernels import drop_outliers_nb
+    from reconstruct_node.correspond import Grouper, _refine, _tri
+
+    cams = _cams(dist=(0, 0, 0, 0, 0))
+    gr = Grouper(cams)
+    n_dropped = 0
+    for seed in range(6):
+        P, xy, mask, f = _problem(seed=seed, N=60)
+        rng = np.random.default_rng(seed)
+        # some rays displaced by 0.3-3 px (a merged blob): the outlier rule's cases
+        off = rng.random(mask.shape) < 0.15
+        xy = xy + np.where(off[..., None], rng.normal(0, 1.5, xy.shape) / f[:, None, None], 0.0)
+        mask = mask & np.isfinite(xy).all(axis=2)
+        X = _refine(gr.Rt, xy, _tri(gr.Rt, xy, mask), mask, gr.f)
+        for thr in (0.6, 0.2, 2.0):
+            gr.rules = type(gr.rules)(outlier_px=thr)
+            ref = gr._drop_outliers(np.ascontiguousarray(xy), mask, X)
+            got, nbad = drop_outliers_nb(gr.Rt, np.ascontiguousarray(xy), mask, X, gr.f, thr)
+            np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+            np.testing.assert_allclose(got[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-12)
+            same = (ref == X) | (np.isnan(ref) & np.isnan(X))
+            changed = int((~same).any(axis=1).sum())
+            assert nbad == changed
+            n_dropped += nbad
+    assert n_dropped > 0
+
+
+def test_gather_candidates_matches_reference():
+    from reconstruct_node._kernels import gather_candidates, gather_candidates_ref
+
+    rng = np.random.default_rng(7)
+    for P in (0, 1, 9):
+        xy_all = rng.normal(size=(40, 2))
+        d_all = rng.normal(size=(40, 3))
+        xy_all[3] = np.nan
+        cs, ps, ix = [], [], []
+        for p in range(P):
+            for c in rng.choice(4, int(rng.integers(1, 5)), replace=False):
+                cs.append(int(c))
+                ps.append(p)
+                ix.append(int(rng.integers(0, 40)))
+        a = [np.array(v, np.int64) for v in (cs, ps, ix)]
+        got = gather_candidates(4, P, *a, xy_all, d_all)
+        ref = gather_candidates_ref(4, P, *a, xy_all, d_all)
+        assert len(got) == len(ref) == 4
+        for g_, r_ in zip(got, ref):
+            assert g_.shape == r_.shape
+            np.testing.assert_array_equal(g_, r_)
+
+
+def test_attach_choices_matches_reference():
+    from reconstruct_node._kernels import attach_choices, attach_choices_ref
+
+    n_ok = 0
+    for seed in range(10):
+        centers, Rt, D, mask, xyz = _frame(seed, P=12)
+        rng = np.random.default_rng(seed)
+        L = int(rng.integers(1, 12))
+        cams = rng.integers(0, 4, L)
+        # lone rays through candidate points (some twice per camera: ambiguous) and random ones
+        tgt = rng.integers(0, len(xyz), L)
+        rays = np.nan_to_num(xyz[tgt]) - centers[cams] + rng.normal(0, 0.002, (L, 3))
+        rays[rng.random(L) < 0.3] = rng.normal(size=3)
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        held = rng.random(mask.shape) < 0.3
+        for P in (1, 2, len(xyz)):
+            for me, amb in ((0.007, 0.01), (0.05, 0.06)):
+                got = attach_choices(centers, cams, rays, xyz[:P], held[:, :P], me, amb)
+                ref = attach_choices_ref(centers, cams, rays, xyz[:P], held[:, :P], me, amb)
+                np.testing.assert_array_equal(got[0], ref[0])
+                np.testing.assert_array_equal(got[1], ref[1])
+                np.testing.assert_allclose(got[2], ref[2], rtol=1e-12, atol=1e-15)
+                n_ok += int(got[0].sum())
+    assert n_ok > 0
+
+
+def test_tracker_kernel_step_matches_reference():
+    from reconstruct_node.segments import SegmentRules, SegmentTracker
+
+    rng = np.random.default_rng(11)
+    for rules in (SegmentRules(), SegmentRules(accel=False, slow=False)):
+        a, b = SegmentTracker(rules, [0]), SegmentTracker(rules, [0])
+        pos = rng.uniform(0, 100, (12, 2))
+        vel = rng.normal(0, 0.8, (12, 2))
+        n_cont = 0
+        for t in range(200):
+            pos += vel
+            vel += rng.normal(0, 0.3, vel.shape)
+            keep = rng.random(len(pos)) > 0.1  # dots missing now and then
+            uv = (pos[keep] + rng.normal(0, 0.05, (int(keep.sum()), 2))).round(1)
+            uv = uv[rng.permutation(len(uv))]
+            if t % 37 == 5:
+                uv = uv[:0]  # an empty frame
+            first_new = a._ids[0]
+            got = a.step(uv)
+            ref = b.step_ref(uv)
+            np.testing.assert_array_equal(got, ref)
+            assert a.ended == b.ended and a._ids == b._ids
+            np.testing.assert_array_equal(a.hist, b.hist)
+            np.testing.assert_array_equal(a.n, b.n)
+            n_cont += int((got < first_new).sum())
+        assert n_cont > 1000  # the continuation rules were exercised, not only new segments
+
+
+def test_two_ray_error_matrix_matches_reference():
+    from reconstruct_node._kernels import two_ray_error_matrix
+
+    rng = np.random.default_rng(8)
+    o1, o2 = np.array([0.0, -5, 1.5]), np.array([4.0, 3, 2.0])
+    for A, B in ((0, 3), (1, 1), (7, 12)):
+        d1 = rng.normal(size=(A, 3))
+        d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+        d2 = rng.normal(size=(B, 3))
+        d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
+        if A and B:
+            d2[0] = d1[0]  # parallel rays
+        got = two_ray_error_matrix(o1, d1, o2, d2)
+        ref = two_ray_error(o1, d1[:, None], o2, d2[None])
+        assert got.shape == (A, B)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+
+
+def test_safe_pairs_kernel_matches_reference():
+    from reconstruct_node.correspond import Grouper
+
+    gr = Grouper(_cams(dist=(0, 0, 0, 0, 0)))
+    rng = np.random.default_rng(9)
+    n_pairs = 0
+    for trial in range(400):
+        A, B = rng.integers(1, 7, 2)
+        M = rng.choice([0.001, 0.002, 0.0029, 0.005, 0.02, np.inf], (A, B),
+                       p=[0.1, 0.1, 0.05, 0.15, 0.3, 0.3])
+        if trial % 5 == 0:
+            M[rng.random((A, B)) < 0.1] = np.nan
+        with np.errstate(invalid="ignore"):
+            ref = gr._safe_pairs_ref(M)
+        got = gr._safe_pairs(M)
+        assert got == [(int(i), int(j)) for i, j in ref]
+        n_pairs += len(got)
+    assert n_pairs > 50
+    assert gr._safe_pairs(np.zeros((0, 3))) == []
+
+
+def test_residual_support_matches_reference():
+    from reconstruct_node._kernels import residual_support, residual_support_ref
+
+    rng = np.random.default_rng(12)
+    for P in (0, 1, 25):
+        mask = rng.random((4, P)) > 0.4
+        dist = rng.uniform(0, 0.005, (4, P))
+        dist[rng.random((4, P)) < 0.1] = np.nan
+        dist[rng.random((4, P)) < 0.05] = np.inf
+        got = residual_support(mask, dist)
+        ref = residual_support_ref(mask, dist)
+        np.testing.assert_array_equal(got[0], ref[0])  # NaN where no finite ray, as nanmean
+        np.testing.assert_array_equal(got[1], ref[1])
+        assert got[1].dtype == np.int64
+
+
+def test_triple_candidates_match_reference():
+    from reconstruct_node._kernels import triple_candidates, triple_candidates_ref
+
+    cams = _cams(dist=(0, 0, 0, 0, 0))
+    Rt = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in cams])
+    centers = np.stack([c.center_m for c in cams])
+    rng = np.random.default_rng(13)
+    n_found = 0
+    for trial in range(12):
+        X = rng.uniform([-1, -1, 0.1], [1, 1, 1.9], (int(rng.integers(1, 8)), 3))
+        cam, xy, D = [], [], []
+        for c in range(4):
+            for x in X:
+                if rng.random() < 0.3:
+                    continue  # not seen by this camera
+                p = Rt[c, :, :3] @ (x + rng.normal(0, 0.002 * (trial % 3), 3)) + Rt[c, :, 3]
+                xy.append(p[:2] / p[2])
+                cam.append(c)
+        if len(cam) < 3:
+            continue
+        cam, xy = np.array(cam, np.int64), np.array(xy)
+        D = np.stack([np.r_[xy[m], 1.0] @ cams[cam[m]].R for m in range(len(cam))])
+        D /= np.linalg.norm(D, axis=1, keepdims=True)
+        for amb in (0.01, 0.05):
+            idx, dm = triple_candidates(Rt, centers, cam, xy, D, amb)
+            idx_r, dm_r = triple_candidates_ref(Rt, centers, cam, xy, D, amb)
+            np.testing.assert_array_equal(idx, idx_r)
+            np.testing.assert_allclose(dm, dm_r, rtol=1e-9, atol=1e-12)
+            n_found += len(idx)
+    assert n_found > 10
+
+
+def test_any_pair_within_matches_reference():
+    from reconstruct_node._kernels import any_pair_within
+
+    rng = np.random.default_rng(14)
+    seen = set()
+    for trial in range(300):
+        xyz = rng.uniform(0, 0.2, (int(rng.integers(0, 9)), 3))
+        if len(xyz) and trial % 4 == 0:
+            xyz[0] = np.nan
+        dd = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
+        np.fill_diagonal(dd, np.inf)
+        ref = bool(np.triu(dd < 0.03).any())
+        assert any_pair_within(xyz, 0.03) == ref
+        seen.add(ref)
+    assert seen == {True, False}
