@@ -207,3 +207,63 @@ def run(quick: bool) -> list[dict]:
                  "points": sum(len(f.tids) for f in rec_on.frames),
                  "baseline_points": sum(len(f.tids) for f in rec_off.frames)})
     return rows
+
+
+def live_step_phases(seconds: float = 20.0, seed: int = 7, skip: int = 10) -> dict:
+    """CPU time (``time.thread_time``) per frame of the live step on the soak's take, by phase.
+
+    The take of ``python -m reconstruct_node.soak --source replay`` (``builtin:walk`` seed 7,
+    default 4-camera rig, 0.1 px noise, occlusion) fed in process through
+    :class:`~reconstruct_node.live.LiveReconstructor` (no sockets, initial labelling inline).
+    Phases: ``tracking`` (2-D segments, every camera), ``table`` (segment table rows),
+    ``grouper`` (:meth:`Grouper.step`), ``labeller`` and ``other`` (rays, output, bookkeeping).
+    Returns ``{phase: {"p50_ms", "p99_ms", "mean_ms"}}`` over the frames after ``skip``.
+    """
+    from common.sim.actors import make_actor
+    from common.sim.rig import default_rig
+
+    from ._kernels import warm_up
+    from .live import LiveReconstructor
+
+    warm_up()
+    cams = default_rig(4).cameras
+    xyz = make_actor("builtin:walk", seconds=seconds, rate_hz=60.0, rng=seed).xyz_m
+    frames, _ = project_dots(cams, xyz, noise_px=0.1, occlude=True, seed=1)
+    lr = LiveReconstructor(cams)
+    acc = {"tracking": 0.0, "table": 0.0, "grouper": 0.0, "labeller": 0.0}
+
+    def timed(fn, name):
+        def run(*a, **kw):
+            t0 = time.thread_time()
+            try:
+                return fn(*a, **kw)
+            finally:
+                acc[name] += time.thread_time() - t0
+        return run
+
+    for tr in lr.trackers:
+        tr.step = timed(tr.step, "tracking")
+    lr.table.add = timed(lr.table.add, "table")
+    lr.grouper.step = timed(lr.grouper.step, "grouper")
+    lr.labeller.step = timed(lr.labeller.step, "labeller")
+    rows = []
+    for k, fr in enumerate(frames):
+        for n in acc:
+            acc[n] = 0.0
+        t0 = time.thread_time()
+        lr.step(k, {c.id: fr[i] for i, c in enumerate(cams)})
+        total = time.thread_time() - t0
+        rows.append([total] + list(acc.values()) + [total - sum(acc.values())])
+    a = 1e3 * np.array(rows[skip:])
+    names = ["total"] + list(acc) + ["other"]
+    return {n: {"p50_ms": float(np.median(a[:, i])), "p99_ms": float(np.percentile(a[:, i], 99)),
+                "mean_ms": float(a[:, i].mean())} for i, n in enumerate(names)}
+
+
+if __name__ == "__main__":  # python -m reconstruct_node.bench: the live step's phase split
+    import os
+
+    res = live_step_phases()
+    print(f"live step phases (CPU ms per frame, soak take), load {os.getloadavg()[0]:.1f}")
+    for n, v in res.items():
+        print(f"  {n:9s} p50 {v['p50_ms']:.3f}  p99 {v['p99_ms']:.3f}  mean {v['mean_ms']:.3f}")
