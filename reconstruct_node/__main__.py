@@ -256,11 +256,12 @@ def main(argv: list[str] | None = None) -> int:
     # pass ever scans it again, so the per-frame collections stay short
     gc.collect()
     gc.freeze()
-    idle_ns = time.time_ns()  # when the loop was last waiting on its socket
+    empty_ns = time.time_ns()  # when the socket's queue was last seen empty
     try:
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
-            # nothing queued yet: the loop waits for the next message (it is idle until it
-            # comes); queued: it came while the loop was busy, since idle_ns at most
+            # nothing queued: the loop waits for the next message, read as it comes; queued:
+            # it came while the loop was busy, after empty_ns (read_wait: an upper bound of
+            # its time in the queue)
             waits = not sub.pending()
             try:
                 got = sub.recv(POLL_MS)
@@ -269,17 +270,20 @@ def main(argv: list[str] | None = None) -> int:
                 log.warning("rejected a message: %s", e)
                 got = None
             if waits or got is None:
-                idle_ns = time.time_ns()
+                empty_ns = time.time_ns()
             while got is not None:
                 topic_, payload = got
                 try:
                     now = time.time_ns()
-                    node.feed(topic_, payload, now, now - idle_ns)
+                    node.feed(topic_, payload, now, now - empty_ns)
                 except MessageError as e:
                     hb.reject(e)
                     log.warning("rejected %s: %s", topic_, e)
+                t_check = time.time_ns()
                 try:
                     got = sub.recv(0)
+                    if got is None:
+                        empty_ns = t_check
                 except MessageError as e:
                     hb.reject(e)
                     got = None
