@@ -247,6 +247,7 @@ class Detector:
         that dtype and dimension (the kernel never writes to the frame)."""
         k = self._k.detect_select
         if not hasattr(k, "overloads"):  # NUMBA_DISABLE_JIT
+            self._entry[key] = k
             return k
         from numba import typeof, types
 
