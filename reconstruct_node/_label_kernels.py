@@ -15,10 +15,11 @@ same floating-point values: labels must not change).
 * :func:`eval_costs` — the mean squared z-score over the picked (most rigid)
   partners.
 
-The choice of the most rigid partners stays with ``np.argsort`` (called by the
-caller on the compacted rows): numpy's sort is not stable on this machine (SIMD
-sorting networks), ties are common (standard deviations at the floor), and only
-the same sort on the same values picks the same partners as before.
+The choice of the most rigid partners stays with a stable ``np.argsort`` (called
+by the caller on the compacted rows): ties are common (standard deviations at
+the floor), and numpy's default sort is not stable (its SIMD sorting networks
+order ties differently on AVX2 and AVX-512 machines), so only a stable sort picks
+the same partners on every CPU.
 """
 from __future__ import annotations
 

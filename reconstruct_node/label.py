@@ -417,7 +417,7 @@ class _FrameCache:
         statistics (Q,) — what :meth:`Labeller._costs` gives per query, the same values:
         each query's partner statistics are gathered and compacted as there
         (:func:`~reconstruct_node._label_kernels.gather_compact`) and sorted by the same
-        ``np.argsort``, one call per partner count.
+        stable ``np.argsort``, one call per partner count.
         """
         r = self.lr.rules
         st = self.lr.state
@@ -443,8 +443,10 @@ class _FrameCache:
             if c == 0:
                 continue
             rows = np.arange(Q) if lo == hi else np.flatnonzero(cnt == c)
-            # as _costs: np.argsort of each query's compacted standard deviations
-            pick = np.ascontiguousarray(np.argsort(S[rows, :c], axis=1)[:, :r.partners])
+            # as _costs: a stable argsort of each query's compacted standard deviations (ties,
+            # common at std_floor_m, go to the lowest column on every CPU)
+            pick = np.argsort(S[rows, :c], axis=1, kind="stable")[:, :r.partners]
+            pick = np.ascontiguousarray(pick)
             _lk.eval_costs(D, pts, kn, rows, pick, cols, S, Mu, B, out, bor)
         return out, bor
 
@@ -569,7 +571,7 @@ class Labeller:
                 continue
             m_ = np.where(own, mu[L, lab], mu[MIRROR[L], MIRROR[lab]])[ok]
             s = np.where(own, sd[L, lab], sd[MIRROR[L], MIRROR[lab]])[ok]
-            pick = np.argsort(s)[:r.partners]
+            pick = np.argsort(s, kind="stable")[:r.partners]
             z = (d[:, ok][:, pick] - m_[pick]) / s[pick]
             out[:, j] = (z * z).mean(axis=1)
             self._borrowed[:, j] = mir[ok][pick].any()

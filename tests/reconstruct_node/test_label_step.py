@@ -86,7 +86,7 @@ def test_gather_and_eval_kernels_match_numpy(seed):
             if c == 0:
                 continue
             rows = np.flatnonzero(cnt == c)
-            pick = np.ascontiguousarray(np.argsort(S[rows, :c], axis=1)[:, :6])
+            pick = np.ascontiguousarray(np.argsort(S[rows, :c], axis=1, kind="stable")[:, :6])
             o1, b1 = np.full((Q, 2), np.inf), np.zeros(Q, bool)
             o2, b2 = o1.copy(), b1.copy()
             lk.eval_costs(D, pts, kn, rows, pick, cols, S, Mu, B, o1, b1)
