@@ -284,7 +284,7 @@ def test_node_rejects_uncalibrated_studio():
         ReconstructNode(_cfg(cams), Calibration(cams[:1]))
 
 
-def test_node_process_replays_a_session(tmp_path, free_port):
+def test_node_process_replays_a_session(tmp_path, free_port, node_kernels):
     """reconstruct-node as its own process: dots in on free ports, markers and status out."""
     from common.transport import Publisher, Subscriber
 
@@ -308,11 +308,12 @@ def test_node_process_replays_a_session(tmp_path, free_port):
     sub = Subscriber([f"tcp://127.0.0.1:{node_port}"], ["markers/", "status/"])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "reconstruct_node", "--config", str(studio),
-                             "--max-seconds", "40"], env=env, stdout=subprocess.PIPE,
+                             "--max-seconds", "150"], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        # wait for the node's first heartbeat: then it is subscribed
-        t_end = time.monotonic() + 20
+        # wait for the node's first heartbeat: then it is subscribed (start-up loads its numba
+        # kernels; at load 8-12 on 2 cores that took more than 20 s)
+        t_end = time.monotonic() + 90
         status = None
         while time.monotonic() < t_end and status is None:
             got = sub.recv(200)
