@@ -263,7 +263,8 @@ def _collect_status(endpoints: list[str], seconds: float, expect: tuple[str, ...
 
     A node of ``expect`` first heard late (a loaded machine starts ten processes slowly; the
     simulated scene then begins where its clock is) still gets ``run_s`` of listening after it
-    is heard, up to ``grace_s`` beyond ``seconds``.
+    is heard, up to ``grace_s`` beyond ``seconds``: while one is still unheard the listening
+    goes on past ``seconds`` (up to ``grace_s``) instead of ending without it.
     """
     from .messages import MessageError, decode
     from .transport import Subscriber
@@ -273,8 +274,9 @@ def _collect_status(endpoints: list[str], seconds: float, expect: tuple[str, ...
     t0 = time.monotonic()
     end = t0 + seconds
     missing = set(expect)
+    limit = t0 + seconds + grace_s
     with Subscriber(endpoints, ["status/"]) as sub:
-        while time.monotonic() < end:
+        while time.monotonic() < (end if not missing else limit):
             try:
                 got = sub.recv(200)
             except MessageError:
@@ -291,7 +293,7 @@ def _collect_status(endpoints: list[str], seconds: float, expect: tuple[str, ...
             if m["src"] in missing:
                 missing.discard(m["src"])
                 if not missing:  # every expected node is up: it gets run_s from now on
-                    end = min(max(end, time.monotonic() + run_s), t0 + seconds + grace_s)
+                    end = min(max(end, time.monotonic() + run_s), limit)
                     if end > t0 + seconds:
                         log.info("nodes started late: listening %.1f s longer",
                                  end - t0 - seconds)
@@ -393,17 +395,23 @@ def run(args) -> dict:
 
 
     # 3. live: nodes as processes --------------------------------------------
-    # the reconstruct node's kernels compile here, once, into the numba cache the node then
-    # loads: on a fresh install the compile (tens of seconds on 2 busy cores) would otherwise
-    # fall inside the short live window
+    # the nodes' kernels compile here, once, into the numba cache the nodes then load: on a
+    # fresh install the compile (tens of seconds on 2 busy cores, in each of the five capture
+    # nodes at once for the detector) would otherwise fall inside the short live window
     try:
+        import numpy as np
+
+        from capture_node.detect import Detector
         from reconstruct_node._kernels import warm_up
+        from reconstruct_node._label_kernels import warm_up as warm_up_labelling
 
         t_w = time.monotonic()
+        Detector(64, 48).detect(np.zeros((48, 64), np.uint8))  # the capture node's warm-up type
         warm_up()
-        log.info("reconstruct kernels ready in %.1f s", time.monotonic() - t_w)
-    except Exception as e:  # the node compiles them itself then
-        log.warning("reconstruct kernels not precompiled: %s", e)
+        warm_up_labelling()
+        log.info("detector and reconstruct kernels ready in %.1f s", time.monotonic() - t_w)
+    except Exception as e:  # the nodes compile them themselves then
+        log.warning("node kernels not precompiled: %s", e)
     names = [f"cam{i + 1}" for i in range(N_CAMERAS)] + [ARM_CAMERA, "reconstruct", "tracker",
                                                           "tracker_control", "synth",
                                                           "synth_command", "recorder"]
