@@ -233,13 +233,26 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
                 p.kill()
                 p.wait(5)
         sub.close()
-    # studio frames at least one camera delivered (the cameras' frame counters count scene
-    # frames from the shared epoch): what the node could publish; the rest were dropped by
-    # every capture node (machine too slow to render/detect), not by reconstruct-node
+    return {"source": "capture", **capture_counts(log)}
+
+
+def capture_counts(log: "_Log") -> dict:
+    """Capture mode's frame accounting over the measured window.
+
+    ``frames_sent``: studio frames at least one camera delivered (the cameras' frame counters
+    count scene frames from the shared epoch): what the node could publish; the rest were
+    dropped by every capture node (machine too slow to render/detect), not by reconstruct-node.
+    ``frames_not_published``: of those, the ones with no ``markers/`` message, matched by
+    capture time (the cameras share one epoch: a studio frame's dots all carry the same t_ns,
+    and its markers the newest of them), so a frame whose dots came just before the window
+    opened and whose markers just after is neither sent nor missing.
+    """
     any_cam = len(set().union(*log.dots.values())) if log.dots else 0
     caps = {n: {k: s.get(k) for k in ("latency_p50_ms", "latency_p99_ms", "dropped", "frames")}
             for n, s in log.status.items() if n.startswith("capture")}
-    return {"source": "capture", "frames_sent": any_cam, "frames_all_cameras":
+    return {"frames_sent": any_cam,
+            "frames_not_published": len(set(log.dots_here) - set(log.t_markers)),
+            "frames_all_cameras":
             len(set.intersection(*log.dots.values())) if log.dots else 0,
             "frames_sent_per_camera": {k: len(v) for k, v in sorted(log.dots.items())},
             "capture_nodes": caps}
@@ -367,7 +380,9 @@ def summary(args, log: _Log, extra: dict) -> dict:
     out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate,
            "node_nice": args.node_nice, **extra,
            "markers_received": len(log.lat),
-           "frames_not_published": extra["frames_sent"] - len(log.lat),  # lost by the node
+           # lost by the node (capture mode: sent frames with no markers, by capture time)
+           "frames_not_published": extra.get("frames_not_published",
+                                             extra["frames_sent"] - len(log.lat)),
            "latency_p50_ms": float(np.median(a)), "latency_p99_ms": float(np.percentile(a, 99)),
            "latency_max_ms": float(np.max(a)), "per_minute_p99_ms": per_min,
            # a node publishing empty frames fast would be no use: how much it labelled

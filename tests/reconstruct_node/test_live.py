@@ -536,3 +536,37 @@ def test_cameras_prepared_ahead_give_the_same_output():
     assert len(outs[True][0]) == len(outs[False][0]) > 150
     assert outs[True][0] == outs[False][0]
     assert sum(n > 0 for n in done) > 100  # prepare did cameras on most frames
+
+
+def test_soak_counts_frames_not_published_by_capture_time():
+    """The capture soak's accounting: a frame whose dots came before the window opened and
+    whose markers after it is neither sent nor missing (it once gave -1); a sent frame with no
+    markers is counted missing."""
+    from common.markers import MARKERS
+    from reconstruct_node.soak import _Log, capture_counts
+
+    cams = _rig(2)
+    frames, _ = project_dots(cams, _walk(0.2), noise_px=0.1, seed=2)
+    msgs = _dots_msgs(cams, frames[:4])
+    t_of = sorted({t for _, t, _ in msgs})
+
+    def markers(t_ns, k):
+        M = len(MARKERS)
+        return encode("markers", "reconstruct", k, t_ns, frame=k, labels=list(MARKERS),
+                      xyz_m=np.zeros((M, 3), "<f4"), residual_m=np.zeros(M, "<f4"),
+                      support=np.full(M, 2, "<u2"), unlabeled_m=np.zeros((0, 3), "<f4"),
+                      latency_ns=1000)
+
+    log = _Log(0)
+    for c, t, p in msgs[:2]:  # frame 0's dots, before the window
+        log.take((f"dots/{cams[c].id}", p))
+    log.start_window()
+    log.take(("markers/lab", markers(t_of[0], 0)))  # its markers, inside
+    for c, t, p in msgs[2:]:  # frames 1-3
+        log.take((f"dots/{cams[c].id}", p))
+    for k in (1, 3):  # frame 2 never published
+        log.take(("markers/lab", markers(t_of[k], k)))
+    n = capture_counts(log)
+    assert n["frames_sent"] == 3 and n["frames_all_cameras"] == 3
+    assert n["frames_not_published"] == 1
+    assert len(log.lat) == 3  # markers received in the window: the old count gave 3 - 3 = 0
