@@ -304,6 +304,22 @@ def warm_up() -> None:
     any_pair_within(np.ones((2, 3)), 0.01)
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _ray_pair_dist(w0, w1, w2, a0, a1, a2, b0, b1, b2):
+    """Distance between the rays ``o1 + s a`` and ``o2 + s b`` (``a``, ``b`` unit,
+    ``w = o2 - o1``): ``|w . (a x b)| / |a x b|``, or for parallel rays the distance of
+    ``o2`` from the first ray."""
+    n0 = a1 * b2 - a2 * b1
+    n1 = a2 * b0 - a0 * b2
+    n2 = a0 * b1 - a1 * b0
+    nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    if nn > 1e-12:
+        return abs(w0 * n0 + w1 * n1 + w2 * n2) / nn
+    p = w0 * a0 + w1 * a1 + w2 * a2
+    q0, q1, q2 = w0 - p * a0, w1 - p * a1, w2 - p * a2
+    return np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+
+
 @njit(cache=True, error_model="numpy")
 def two_ray_error_stats(o1, d1, o2, d2):
     """(max, mean) over frames of half the distance between rays ``o1 + s d1[i]``, ``o2 + s d2[i]``.
@@ -319,19 +335,8 @@ def two_ray_error_stats(o1, d1, o2, d2):
     emax = 0.0
     esum = 0.0
     for i in range(n):
-        a0, a1, a2 = d1[i, 0], d1[i, 1], d1[i, 2]
-        b0, b1, b2 = d2[i, 0], d2[i, 1], d2[i, 2]
-        n0 = a1 * b2 - a2 * b1
-        n1 = a2 * b0 - a0 * b2
-        n2 = a0 * b1 - a1 * b0
-        nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-        if nn > 1e-12:
-            e = abs(w0 * n0 + w1 * n1 + w2 * n2) / nn
-        else:
-            p = w0 * a0 + w1 * a1 + w2 * a2
-            q0, q1, q2 = w0 - p * a0, w1 - p * a1, w2 - p * a2
-            e = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        e *= 0.5
+        e = 0.5 * _ray_pair_dist(w0, w1, w2, d1[i, 0], d1[i, 1], d1[i, 2],
+                                 d2[i, 0], d2[i, 1], d2[i, 2])
         if e > emax or e != e:
             emax = e
         esum += e
@@ -759,18 +764,8 @@ def two_ray_error_matrix(o1, d1, o2, d2):
     for i in range(A):
         a0, a1, a2 = d1[i, 0], d1[i, 1], d1[i, 2]
         for j in range(B):
-            b0, b1, b2 = d2[j, 0], d2[j, 1], d2[j, 2]
-            n0 = a1 * b2 - a2 * b1
-            n1 = a2 * b0 - a0 * b2
-            n2 = a0 * b1 - a1 * b0
-            nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-            if nn > 1e-12:
-                e = abs(w0 * n0 + w1 * n1 + w2 * n2) / nn
-            else:
-                p = w0 * a0 + w1 * a1 + w2 * a2
-                q0, q1, q2 = w0 - p * a0, w1 - p * a1, w2 - p * a2
-                e = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-            out[i, j] = 0.5 * e
+            out[i, j] = 0.5 * _ray_pair_dist(w0, w1, w2, a0, a1, a2, d2[j, 0], d2[j, 1],
+                                             d2[j, 2])
     return out
 
 
