@@ -215,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nice", type=int, default=0,
                     help="scheduling niceness of the node (negative: ahead of batch work on a "
                     "shared machine; needs the privilege, e.g. systemd Nice=); 0 leaves it")
+    ap.add_argument("--no-prepare-ahead", action="store_true",
+                    help="do not do the 2-D part of the cameras already in while a frame waits "
+                    "for its last camera (for A/B measurements; the output is the same)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s reconstruct-node %(levelname)s %(message)s")
@@ -232,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(cal_path).is_absolute() and not Path(cal_path).exists():
             cal_path = str(Path(args.config).parent / cal_path)
         # the initial-labelling search (tens of ms) runs in a worker process: never on a frame
-        node = ReconstructNode(cfg, load_calibration(cal_path), async_init=True)
+        node = ReconstructNode(cfg, load_calibration(cal_path), async_init=True,
+                               prepare_ahead=not args.no_prepare_ahead)
     except InputError as e:
         print(f"reconstruct-node: error: {e}", file=sys.stderr)
         return 2

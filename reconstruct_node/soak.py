@@ -127,9 +127,11 @@ def _studio(tmp: Path, cams, ports, node_port, rate, source_specs) -> Path:
     return tmp / "studio.toml"
 
 
-def _start_node(studio: Path, seconds: float, tmp: Path, nice: int = 0) -> subprocess.Popen:
+def _start_node(studio: Path, seconds: float, tmp: Path, nice: int = 0,
+                extra: list | None = None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "reconstruct_node", "--config", str(studio),
-                             "--max-seconds", str(seconds), "--nice", str(nice)],
+                             "--max-seconds", str(seconds), "--nice", str(nice),
+                             *(extra or [])],
                             stdout=open(tmp / "reconstruct-node.log", "w"),
                             stderr=subprocess.STDOUT, env=_env())
 
@@ -178,7 +180,7 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
         # its time limit covers the longest wait for the cameras below, and the run
         wait_s = max(300.0, 3 * args.startup)
         procs["reconstruct"] = _start_node(studio0, args.seconds + wait_s + 360, tmp,
-                                           args.node_nice)
+                                           args.node_nice, args.node_arg)
         log = _Log(time.time_ns())
         log_holder.append(log)
         _wait_status(sub, log, "reconstruct", procs["reconstruct"], 300)
@@ -276,7 +278,7 @@ def run_replay(args, tmp: Path, log_holder: list) -> dict:
     studio = _studio(tmp, cams, ports, node_port, args.rate, ["sim:x"] * len(cams))
     pubs = [Publisher(f"tcp://127.0.0.1:{p}") for p in ports]
     sub = Subscriber([f"tcp://127.0.0.1:{node_port}"], ["markers/", "status/"])
-    proc = _start_node(studio, args.seconds + 60, tmp, args.node_nice)
+    proc = _start_node(studio, args.seconds + 60, tmp, args.node_nice, args.node_arg)
     sent = 0
     try:
         log = _Log(time.time_ns())
@@ -378,7 +380,7 @@ def summary(args, log: _Log, extra: dict) -> dict:
     keys = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late", "incomplete",
             "initial_labelling")
     out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate,
-           "node_nice": args.node_nice, **extra,
+           "node_nice": args.node_nice, "node_args": list(args.node_arg), **extra,
            "markers_received": len(log.lat),
            # lost by the node (capture mode: sent frames with no markers, by capture time)
            "frames_not_published": extra.get("frames_not_published",
@@ -411,6 +413,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=60.0)
     ap.add_argument("--node-nice", type=int, default=0,
                     help="reconstruct-node --nice (e.g. -10: ahead of other work on the machine)")
+    ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
+                    help="pass ARG to reconstruct-node (repeat; e.g. "
+                    "--node-arg=--no-prepare-ahead)")
     ap.add_argument("--json")
     ap.add_argument("--png")
     args = ap.parse_args(argv)
