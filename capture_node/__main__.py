@@ -266,7 +266,7 @@ def run(args) -> int:
     cpu0, t_run0 = time.process_time(), time.monotonic()  # the loop's CPU use, for the exit line
     gc.disable()  # collections run in the loop, after a frame is published
     n_young = 0
-    send = frame_sender(pub)
+    send = pub.send
     try:
         while not stop.is_set():
             if end is not None and time.monotonic() >= end:
@@ -337,39 +337,6 @@ def run(args) -> int:
           f"cpu {time.process_time() - cpu0:.2f} s in {time.monotonic() - t_run0:.1f} s",
           file=sys.stderr)
     return 0
-
-
-def frame_sender(pub):
-    """``send(topic, payload)`` for the frame loop: the two-part message of
-    :meth:`common.transport.Publisher.send` (topic, payload; non-blocking, small payloads
-    copied, large ones zero-copy, ``pub.sent`` counted) through pyzmq's Cython ``send``
-    directly, topics encoded once.  pyzmq's Python layers (``send_multipart``, the sugar
-    ``Socket.send``) cost ~55 us of CPU per frame after the node's sleep between frames (cold
-    caches: 109-112 us against 51-53 us for the two Cython calls, paced 120 Hz, load 10-11);
-    falls back to ``pub.send`` when pyzmq has no such class."""
-    import zmq
-    from common.transport import ZERO_COPY_BYTES
-
-    raw = getattr(getattr(zmq, "backend", None), "Socket", None)
-    sock = pub.sock
-    if raw is None or not isinstance(sock, raw) or not hasattr(raw, "send"):
-        return pub.send
-    raw_send = raw.send
-    more, last, again = zmq.SNDMORE | zmq.NOBLOCK, zmq.NOBLOCK, zmq.Again
-    topics: dict = {}
-
-    def send(topic: str, payload: bytes) -> None:
-        tb = topics.get(topic)
-        if tb is None:
-            tb = topics[topic] = topic.encode()
-        try:
-            raw_send(sock, tb, more)
-            raw_send(sock, payload, last, len(payload) < ZERO_COPY_BYTES)
-            pub.sent += 1
-        except again:
-            pass
-
-    return send
 
 
 def _set_timer_slack(ns: int) -> None:

@@ -73,6 +73,35 @@ def test_subscriber_pending_tells_a_queued_message_without_taking_it(endpoint):
         assert not sub.pending()
 
 
+def test_publisher_direct_send_sends_what_send_multipart_sends(endpoint):
+    """Publisher.send's direct Cython path: the same two-part messages as its send_multipart
+    fallback, small (copied) and large (zero-copy) payloads, counted."""
+    ep = endpoint()
+    pub = Publisher(ep)
+    sub = Subscriber([ep], [""])
+    slow = Publisher.__new__(Publisher)  # the same socket through the fallback path
+    slow.__dict__.update(pub.__dict__, _raw_send=None, _topics={})
+    try:
+        assert pub._raw_send is not None  # pyzmq has its Cython Socket here
+        small, big = b"\x01\x02" * 100, bytes(range(256)) * 1024  # 200 B, 256 kB
+        deadline = time.monotonic() + 10
+        got = None
+        while got is None and time.monotonic() < deadline:  # slow joiner
+            pub.send("dots/c1", small)
+            got = sub.recv(100)
+        assert got == ("dots/c1", small)
+        while sub.recv(100) is not None:
+            pass
+        n0, s0 = pub.sent, slow.sent
+        for tp, payload in (("dots/c1", small), ("frame/c1", big), ("dots/c1", b"")):
+            pub.send(tp, payload)
+            slow.send(tp, payload)
+            assert sub.recv(2000) == sub.recv(2000) == (tp, payload)
+        assert pub.sent == n0 + 3 and slow.sent == s0 + 3
+    finally:
+        sub.close()
+        pub.close()
+
 def test_subscriber_to_several_publishers(endpoint):
     eps = [endpoint(), endpoint()]
     pubs = [Publisher(e) for e in eps]
