@@ -241,6 +241,23 @@ class Processes:
         return codes
 
 
+def warm_node_kernels() -> None:
+    """Put the live nodes' numba kernels in numba's cache (compiled, or loaded when there):
+    the capture node's detector (uint8 frames, the type of its start-up warm-up), the
+    reconstruct node's and its labeller's.  Nodes started together on a cold cache would
+    otherwise each compile their own copy at once (~40 s of CPU a capture node for the
+    detector on the 2-core machine) inside a short live window."""
+    import numpy as np
+
+    from capture_node.detect import Detector
+    from reconstruct_node._kernels import warm_up
+    from reconstruct_node._label_kernels import warm_up as warm_up_labelling
+
+    Detector(64, 48).detect(np.zeros((48, 64), np.uint8))
+    warm_up()
+    warm_up_labelling()
+
+
 def _wait_status(endpoint: str, node: str, timeout_s: float) -> bool:
     """True once ``status/<node>`` is heard on ``endpoint`` (False after ``timeout_s``)."""
     from .messages import MessageError
@@ -399,16 +416,8 @@ def run(args) -> dict:
     # fresh install the compile (tens of seconds on 2 busy cores, in each of the five capture
     # nodes at once for the detector) would otherwise fall inside the short live window
     try:
-        import numpy as np
-
-        from capture_node.detect import Detector
-        from reconstruct_node._kernels import warm_up
-        from reconstruct_node._label_kernels import warm_up as warm_up_labelling
-
         t_w = time.monotonic()
-        Detector(64, 48).detect(np.zeros((48, 64), np.uint8))  # the capture node's warm-up type
-        warm_up()
-        warm_up_labelling()
+        warm_node_kernels()
         log.info("detector and reconstruct kernels ready in %.1f s", time.monotonic() - t_w)
     except Exception as e:  # the nodes compile them themselves then
         log.warning("node kernels not precompiled: %s", e)

@@ -179,8 +179,7 @@ class ReconstructNode:
                     self.np.abs(dt).max() > 0.05)
             fr = self.rec.step(k, uv, dt, t_ns)
             c1 = time.thread_time_ns()
-            t1 = clock()
-            pub_ns = clock()
+            t1 = pub_ns = clock()
             topic_ = markers_topic(self.studio)
             payload = markers_payload(fr, self.src, self.seq, pub_ns)
             self.seq += 1

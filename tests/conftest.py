@@ -164,12 +164,6 @@ def node_kernels():
     their own copy, at once: about 40 s of CPU per capture node for ``detect_select`` (measured
     on the 2-core CI machine), which a short live window does not survive.  In the full suite
     the kernel tests have compiled these already, and this costs well under a second."""
-    import numpy as np
+    from common.demo import warm_node_kernels
 
-    from capture_node.detect import Detector
-    from reconstruct_node._kernels import warm_up
-    from reconstruct_node._label_kernels import warm_up as warm_up_labelling
-
-    Detector(64, 48).detect(np.zeros((48, 64), np.uint8))
-    warm_up()
-    warm_up_labelling()  # the node's Labeller loads these at start-up
+    warm_node_kernels()
