@@ -122,7 +122,8 @@ class SegmentTable:
         self.xy: dict[int, list] = {}
         self._arr: dict[int, np.ndarray] = {}
         # rows of forgotten segments, freed a few per add() (freeing thousands of row views
-        # at once cost 3-5 ms in the frame that forgot them)
+        # at once cost 3-5 ms in the frame that forgot them); the more are waiting, the more
+        # each add() frees, so the list stays bounded however fast segments end
         self._trash: list = []
 
     def add(self, t: int, cam: int, sids: np.ndarray, xy: np.ndarray, dirs: np.ndarray) -> None:
@@ -137,8 +138,9 @@ class SegmentTable:
             else:
                 ds.append(d)
                 XY[s].append(x)
-        if self._trash:
-            del self._trash[-1]
+        trash = self._trash
+        if trash:
+            del trash[-1 - len(trash) // 32:]
 
     def t1(self, s: int) -> int:
         """Last frame of segment ``s`` so far."""

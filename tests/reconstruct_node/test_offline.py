@@ -429,3 +429,23 @@ def test_offline_labelling_when_no_frame_has_every_marker():
     assert labelled[hide] == 0  # no thread takes the label of the marker never seen
     others = np.delete(labelled, hide)
     assert (others > 0.4).all() and (others > 0.9).sum() >= 15  # (RHIP is often occluded)
+
+
+def test_segment_table_frees_forgotten_rows_as_fast_as_segments_end():
+    """Forgotten segments' rows are freed a few per add(), but never fall behind: 4 cameras
+    each ending 10 one-frame segments a frame (flickering stray dots) for 2000 frames leave a
+    bounded backlog (freeing one entry per add() left 76 more every frame: 152,000)."""
+    import numpy as np
+
+    from reconstruct_node.correspond import SegmentTable
+
+    tab = SegmentTable()
+    sid = 0
+    for t in range(2000):
+        for c in range(4):
+            ids = np.arange(sid, sid + 10)
+            sid += 10
+            tab.add(t, c, ids, np.zeros((10, 2)), np.zeros((10, 3)))
+        tab.forget_before(t)
+    assert len(tab.t0) == 40
+    assert len(tab._trash) < 1000
