@@ -872,7 +872,6 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
         thr16 = t - 1
     one = np.uint64(1)
     vid = vid0
-    K = out.shape[0]
     KW = np.uint64(((127 - rt) if 0 <= rt < 127 else 0) * 0x0101010101010101)
     use_words = use_words and 0 <= rt < 127
     maxruns = W // 2 + 2
