@@ -89,6 +89,25 @@ class ReconstructNode:
         self.timing = {k: collections.deque(maxlen=1000) for k in self.parts}
         self.to_arrival_ms = self.timing["capture_to_arrival"]
         self.in_node_ms = self.timing["in_node"]
+        # --latency-log: every message read (t_ns, camera index, read ns) and every frame
+        # published (t_ns, first read, last read, released, step start, step end, sent), flat
+        self.read_log = None
+        self.frame_log = None
+
+    def keep_log(self) -> None:
+        """Keep every message's read time and every frame's times (:meth:`save_log`)."""
+        from array import array
+
+        self.read_log, self.frame_log = array("q"), array("q")
+
+    def save_log(self, path) -> None:
+        """The kept times as ``.npz``: ``reads`` (N, 3) = capture t_ns, camera index (in
+        ``cams``), read ns; ``frames`` (M, 7) = newest capture t_ns, first read, last read,
+        released, step start, step end, sent ns (CLOCK_REALTIME)."""
+        np = self.np
+        np.savez(path, reads=np.frombuffer(self.read_log, np.int64).reshape(-1, 3),
+                 frames=np.frombuffer(self.frame_log, np.int64).reshape(-1, 7),
+                 cams=np.array(self.asm.cam_ids))
 
     def breakdown(self) -> dict:
         """p50/p99 (ms) of every part of the latency over the last 1000 frames."""
@@ -119,6 +138,8 @@ class ReconstructNode:
             self.ignored += 1
             return
         self.asm.add(msg, now_ns, busy_ns)
+        if self.read_log is not None:
+            self.read_log.extend((msg["t_ns"], self.asm.index.get(msg["cam"], -1), now_ns))
 
     def _prepare(self) -> None:
         """When the loop is about to wait (every message read, every ready frame done) and the
@@ -198,6 +219,8 @@ class ReconstructNode:
                 timing["step_cpu"].append((c1 - c0) * 1e-6)
                 timing["publish"].append((t2 - t1) * 1e-6)
                 timing["in_node"].append((t2 - last) * 1e-6)
+                if self.frame_log is not None:
+                    self.frame_log.extend((t_ns, first, last, released, t0, t1, t2))
             out.append((topic_, payload, pub_ns - t_ns))
         if self.prepare_ahead:
             self._prepare()
@@ -217,6 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-prepare-ahead", action="store_true",
                     help="do not do the 2-D part of the cameras already in while a frame waits "
                     "for its last camera (for A/B measurements; the output is the same)")
+    ap.add_argument("--latency-log", metavar="NPZ",
+                    help="write every message's read time and every frame's times here at exit "
+                    "(.npz, see ReconstructNode.save_log; the soak reads it)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s reconstruct-node %(levelname)s %(message)s")
@@ -240,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reconstruct-node: error: {e}", file=sys.stderr)
         return 2
     sec = cfg.reconstruct
+    if args.latency_log:
+        node.keep_log()
     if args.nice:
         # before the sockets: ZeroMQ's I/O thread inherits it
         try:
@@ -315,6 +343,8 @@ def main(argv: list[str] | None = None) -> int:
             node.close()
             sub.close()
             pub.close()
+            if args.latency_log:
+                node.save_log(args.latency_log)
     return 0
 
 

@@ -15,9 +15,16 @@ the capture nodes' own detect-and-publish delay.
 occlusion) and published by this process for all cameras at once, looping the
 take, with a trigger (no capture nodes; the node's own cost only).
 
-The soak also listens to the cameras' ``dots/`` (frames sent per camera) and to
-every ``status/`` (the node's ``skipped``/``lost``/``late``/``incomplete`` and its
-latency breakdown, the capture nodes' own latency).  It prints progress every
+The soak listens to every ``status/`` (the node's ``skipped``/``lost``/``late``/
+``incomplete`` and its latency breakdown, the capture nodes' own latency) and, capture
+mode, runs every process with ``--latency-log``: after the run it joins the capture nodes'
+logs (each frame's publish time) with the node's (each message's read time, each frame's
+release/step/send times) by capture time, which gives the frame accounting (``frames_sent``
+= studio frames some camera published in the window) and the split of every frame's latency
+(``split``: cameras' publish, publish -> read by the node, in the node) with no cost while it
+runs.  ``--watch-dots`` also subscribes the soak to the cameras' ``dots/`` and decodes them
+as they come (capture -> delivered to a second listener; off by default: 4 more receptions
+and decodes in this process at the frame's critical moment, on the same cores).  It prints progress every
 10 s to stderr and a final JSON summary to stdout (p50/p99/max latency, per-minute
 p99, frames sent/received, skipped/lost, load average); ``--json``/``--png`` write
 it and a latency plot.
@@ -35,6 +42,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zmq
 
 WALK_SEED = 7
 
@@ -77,6 +85,7 @@ class _Log:
         self.status: dict[str, dict] = {}
         self.load: list[float] = []
         self.base: dict = {}  # node counters at the start of the measured window
+        self.log_split: dict | None = None  # capture mode: split from the processes' logs
 
     def start_window(self) -> None:
         """Forget what came before now (start-up); the node's counters so far become the base."""
@@ -128,10 +137,11 @@ def _studio(tmp: Path, cams, ports, node_port, rate, source_specs) -> Path:
 
 
 def _start_node(studio: Path, seconds: float, tmp: Path, nice: int = 0,
-                extra: list | None = None) -> subprocess.Popen:
+                extra: list | None = None, latency_log: Path | None = None) -> subprocess.Popen:
+    log_arg = ["--latency-log", str(latency_log)] if latency_log else []
     return subprocess.Popen([sys.executable, "-m", "reconstruct_node", "--config", str(studio),
                              "--max-seconds", str(seconds), "--nice", str(nice),
-                             *(extra or [])],
+                             *log_arg, *(extra or [])],
                             stdout=open(tmp / "reconstruct-node.log", "w"),
                             stderr=subprocess.STDOUT, env=_env())
 
@@ -180,7 +190,7 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
         # its time limit covers the longest wait for the cameras below, and the run
         wait_s = max(300.0, 3 * args.startup)
         procs["reconstruct"] = _start_node(studio0, args.seconds + wait_s + 360, tmp,
-                                           args.node_nice, args.node_arg)
+                                           args.node_nice, args.node_arg, tmp / "node-lat.npz")
         log = _Log(time.time_ns())
         log_holder.append(log)
         _wait_status(sub, log, "reconstruct", procs["reconstruct"], 300)
@@ -189,7 +199,8 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
                          [s.replace("EPOCH", str(epoch_ns)) for s in specs])
         for c in cams:
             procs[c.id] = subprocess.Popen(
-                [sys.executable, "-m", "capture_node", "--config", str(studio), "--camera", c.id],
+                [sys.executable, "-m", "capture_node", "--config", str(studio), "--camera", c.id,
+                 "--latency-log", str(tmp / f"capture-{c.id}-lat.npy")],
                 stdout=open(tmp / f"capture-{c.id}.log", "w"), stderr=subprocess.STDOUT,
                 env=_env())
         # the measured window starts when every camera publishes (a capture node may take
@@ -203,6 +214,8 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
                 raise SystemExit(f"exited early: {dead} (logs in {tmp})")
         if len(log.dots) < len(cams):
             raise SystemExit(f"only cameras {sorted(log.dots)} published (logs in {tmp})")
+        if not args.watch_dots:  # the capture nodes' and the node's logs count the frames
+            sub.sock.setsockopt(zmq.UNSUBSCRIBE, b"dots/")
         log.start_window()
         t0_ns = log.t0_ns
         t_stop = t0_ns + int(args.seconds * 1e9)
@@ -212,7 +225,8 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
             t_s = (time.time_ns() - t0_ns) * 1e-9
             if t_s >= next_report:
                 log.load.append(os.getloadavg()[0])
-                sent = len(set().union(*log.dots.values())) if log.dots else 0
+                sent = (len(set().union(*log.dots.values())) if args.watch_dots
+                        else _node_frames(log))
                 _progress(log, t_s, args.seconds, sent)
                 next_report += 10.0
             dead = [n for n, p in procs.items() if p.poll() is not None]
@@ -235,7 +249,105 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
                 p.kill()
                 p.wait(5)
         sub.close()
-    return {"source": "capture", **capture_counts(log)}
+    out = {"source": "capture", "watch_dots": bool(args.watch_dots)}
+    logs = _read_logs(tmp, cams)
+    if logs is not None:
+        out.update(log_counts(log, *logs, t0_ns, t_stop))
+        log.log_split = log_split(log, *logs, t0_ns, t_stop)
+    if args.watch_dots:
+        out["dots_watch"] = capture_counts(log)
+        if logs is None:
+            out.update(out["dots_watch"])
+    return out
+
+
+def _node_frames(log: "_Log") -> int:
+    """Frames the node published in the window so far (its status)."""
+    st = log.status.get("reconstruct", {})
+    return int((st.get("frames") or 0) - (log.base.get("frames") or 0))
+
+
+def _read_logs(tmp: Path, cams):
+    """The capture nodes' ``--latency-log`` ({cam: (N, 4)}) and the node's (reads, frames, cam
+    ids), or None when one is missing (a process killed before it wrote it)."""
+    try:
+        cap = {c.id: np.load(tmp / f"capture-{c.id}-lat.npy") for c in cams}
+        z = np.load(tmp / "node-lat.npz")
+        return cap, z["reads"], z["frames"], [str(c) for c in z["cams"]]
+    except (OSError, KeyError, ValueError) as e:
+        print(f"soak: latency logs incomplete ({e}): no log-based counts", file=sys.stderr)
+        return None
+
+
+def _published(cap: dict, t0_ns: int, t_stop: int) -> dict:
+    """{(t_ns, cam): publish ns} of the messages the cameras sent in the window."""
+    out = {}
+    for cam, a in cap.items():
+        if not len(a):
+            continue
+        pub = a[:, 0] + a[:, 1]
+        sel = (pub >= t0_ns) & (pub < t_stop)
+        for t, p in zip(a[sel, 0].tolist(), pub[sel].tolist()):
+            out[(t, cam)] = p
+    return out
+
+
+def log_counts(log: "_Log", cap: dict, reads, frames, cam_ids, t0_ns: int,
+               t_stop: int) -> dict:
+    """Capture mode's frame accounting from the processes' own logs (see
+    :func:`capture_counts` for the meaning; here "sent" = published by a capture node in the
+    window, by its own clock, and "read" = read by the node)."""
+    pub = _published(cap, t0_ns, t_stop)
+    sent: dict[int, set] = {}
+    for t, cam in pub:
+        sent.setdefault(t, set()).add(cam)
+    per_cam = {c: sum(1 for (_, cc) in pub if cc == c) for c in sorted(cap)}
+    read = {(int(t), cam_ids[int(i)]) for t, i, _ in reads.tolist() if 0 <= i < len(cam_ids)}
+    caps = {n: {k: s.get(k) for k in ("latency_p50_ms", "latency_p99_ms", "dropped", "frames")}
+            for n, s in log.status.items() if n.startswith("capture")}
+    return {"frames_sent": len(sent),
+            "frames_not_published": len(set(sent) - set(log.t_markers)),
+            "frames_all_cameras": sum(len(v) == len(cap) for v in sent.values()),
+            "frames_sent_per_camera": per_cam,
+            "messages_sent_not_read_by_node": len(set(pub) - read),
+            "capture_nodes": caps}
+
+
+def log_split(log: "_Log", cap: dict, reads, frames, cam_ids, t0_ns: int,
+              t_stop: int) -> dict:
+    """Every frame's latency split from the logs (ms, p50/p99 over the window's frames):
+    ``cameras_publish``: capture -> sent by each capture node; ``newest_camera_publish``:
+    capture -> the last of a frame's cameras sent; ``publish_to_read``: a message's send by its
+    capture node -> its read by the node's loop (zmq, both processes' wake-ups, the node's
+    busy time), per camera and for all; ``newest_publish_to_last_read``: the frame's last
+    camera send -> its last message read (not always the same camera's); ``capture_to_last_read``,
+    ``last_read_to_sent`` (release, queue, step, encode and send in the node) and ``latency``
+    (capture -> sent, the node's latency_ns) of the same frames."""
+    pub = _published(cap, t0_ns, t_stop)
+    ms = 1e-6
+    per_cam: dict[str, list] = {c: [] for c in sorted(cap)}
+    for t, i, r in reads.tolist():
+        c = cam_ids[int(i)] if 0 <= i < len(cam_ids) else None
+        p = pub.get((t, c))
+        if p is not None:
+            per_cam[c].append((r - p) * ms)
+    newest: dict[int, int] = {}
+    for (t, _), p in pub.items():
+        newest[t] = max(newest.get(t, 0), p)
+    fr = frames[np.isin(frames[:, 0], np.fromiter(newest, np.int64, len(newest)))]         if len(frames) and newest else frames[:0]
+    t, last, sent = fr[:, 0], fr[:, 2], fr[:, 6]
+    nw = np.array([newest[int(x)] for x in t], np.int64)
+    out = {"cameras_publish": {c: _p(a[(a[:, 0] + a[:, 1] >= t0_ns)
+                                       & (a[:, 0] + a[:, 1] < t_stop), 1] * ms)
+                               for c, a in sorted(cap.items()) if len(a)},
+           "newest_camera_publish": _p((nw - t) * ms),
+           "publish_to_read": {c: _p(v) for c, v in per_cam.items()},
+           "publish_to_read_all": _p([x for v in per_cam.values() for x in v]),
+           "newest_publish_to_last_read": _p((last - nw) * ms),
+           "capture_to_last_read": _p((last - t) * ms),
+           "last_read_to_sent": _p((sent - last) * ms),
+           "latency": _p((sent - t) * ms)}
+    return out
 
 
 def capture_counts(log: "_Log") -> dict:
@@ -363,6 +475,8 @@ def split(log: _Log) -> dict:
     out["node"] = {k: {"p50": st.get(f"{k}_p50_ms"), "p99": st.get(f"{k}_p99_ms")}
                    for k in NODE_PARTS if f"{k}_p50_ms" in st}
     out["capture_to_markers_received_here"] = _p(log.lat_here)
+    if log.log_split is not None:
+        out["from_logs"] = log.log_split
     return out
 
 
@@ -401,7 +515,7 @@ def summary(args, log: _Log, extra: dict) -> dict:
     return out
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--source", choices=("capture", "replay"), default="capture",
@@ -416,9 +530,17 @@ def main(argv=None) -> int:
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
                     help="pass ARG to reconstruct-node (repeat; e.g. "
                     "--node-arg=--no-prepare-ahead)")
+    ap.add_argument("--watch-dots", action="store_true",
+                    help="capture: also receive and decode every camera's dots/ in the soak "
+                    "while it runs (capture -> delivered to a second listener; costs CPU at "
+                    "each frame's critical moment, so off by default)")
     ap.add_argument("--json")
     ap.add_argument("--png")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="recon-soak-"))
     holder: list = []
     extra = (run_capture if args.source == "capture" else run_replay)(args, tmp, holder)
