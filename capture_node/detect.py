@@ -209,6 +209,7 @@ class Detector:
         self._shape = (self.height, self.width)
         self._word_path = self.width % 8 == 0
         self._frames = 0
+        self._bg_ahead = False  # refresh_background ran the estimate the next call is due for
         self.overflow = 0
         self.last_rejected = 0
         self.last_found = 0
@@ -225,6 +226,26 @@ class Detector:
         and for a camera re-opened with another exposure or gain.
         """
         self._frames = 0
+        self._bg_ahead = False
+
+    def refresh_background(self, frame: np.ndarray) -> bool:
+        """Run the periodic automatic background and threshold estimate now, from ``frame``,
+        if the next :meth:`detect` call is due for it (every ``BACKGROUND_EVERY`` frames after
+        the first); that call then uses this estimate instead of making one.
+
+        For a caller that can do the estimate after a frame is published, off the next frame's
+        path (the capture node: the estimate takes 0.4-0.6 ms on a cold cache, which every 30th
+        frame's capture->publish carried).  The first frame (and the first after
+        :meth:`restart_background`) is still estimated inside :meth:`detect`.  Returns whether
+        the estimate ran.
+        """
+        if (self._frames == 0 or self._frames % BACKGROUND_EVERY or self._bg_ahead
+                or not (self._auto_bg or self._auto_thr)):
+            return False
+        self._update_background(_check_frame(frame, self.width, self.height))
+        self._set_levels()
+        self._bg_ahead = True
+        return True
 
     def set_mask(self, mask) -> None:
         """Replace the region-of-interest mask (None = whole frame)."""
@@ -291,8 +312,10 @@ class Detector:
             dt = frame.dtype
         dt = dt.num
         if self._frames % BACKGROUND_EVERY == 0 and (self._auto_bg or self._auto_thr):
-            self._update_background(frame)
-            self._set_levels()
+            if not self._bg_ahead:
+                self._update_background(frame)
+                self._set_levels()
+            self._bg_ahead = False
         self._frames += 1
         p = self._params
         if dt == _U8.num and self._word_path:
