@@ -227,6 +227,23 @@ class ReconstructNode:
         return out
 
 
+def set_realtime(prio: int) -> None:
+    """SCHED_FIFO at ``prio`` for every thread of this process (the kernel's RT throttling
+    still leaves 5 % of each CPU to the rest), reset on fork (a worker started later runs at
+    normal priority); without the privilege: a warning, the node goes on."""
+    if not hasattr(os, "sched_setscheduler"):
+        log.warning("--realtime: not supported on this platform")
+        return
+    policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+    try:
+        for tid in (int(t) for t in os.listdir("/proc/self/task")):
+            os.sched_setscheduler(tid, policy, os.sched_param(prio))
+    except (OSError, ValueError) as e:
+        log.warning("--realtime %d: %s (the node runs at normal priority)", prio, e)
+        return
+    log.info("SCHED_FIFO %d for %d threads", prio, len(os.listdir("/proc/self/task")))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="reconstruct-node", description=__doc__.splitlines()[0])
     ap.add_argument("--config", required=True, help="studio.toml")
@@ -237,6 +254,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nice", type=int, default=0,
                     help="scheduling niceness of the node (negative: ahead of batch work on a "
                     "shared machine; needs the privilege, e.g. systemd Nice=); 0 leaves it")
+    ap.add_argument("--realtime", type=int, default=0, metavar="PRIO",
+                    help="SCHED_FIFO at PRIO (1-99) for the node's threads, its ZeroMQ I/O "
+                    "thread included (needs the privilege, e.g. systemd CPUSchedulingPolicy=); "
+                    "the labelling worker stays at normal priority; 0 (default): off")
     ap.add_argument("--no-prepare-ahead", action="store_true",
                     help="do not do the 2-D part of the cameras already in while a frame waits "
                     "for its last camera (for A/B measurements; the output is the same)")
@@ -278,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     pub = Publisher(args.publish or sec.publish, bind=sec.bind or None)
     sub = Subscriber([c.publish for c in cfg.cameras if c.id in node.asm.index],
                      [f"dots/{c}" for c in node.asm.cam_ids])
+    if args.realtime:
+        # after the sockets: the context's I/O thread exists now and gets it too
+        set_realtime(args.realtime)
     hb = Heartbeat("reconstruct", "reconstruct")
     hb.state = "running"
     log.info("subscribed to %d cameras, publishing markers/%s on %s", len(node.asm.cam_ids),

@@ -152,3 +152,33 @@ def test_soak_splits_each_frames_latency_from_the_logs():
     assert s["newest_publish_to_last_read"]["p50"] == 0.5
     assert s["last_read_to_sent"] == {"p50": 1.2, "p99": 1.2, "n": 3}
     assert s["latency"]["p50"] == pytest.approx(3.7)
+
+
+def test_realtime_sets_fifo_for_every_thread_and_not_for_children():
+    """--realtime: every thread of the node (the ZeroMQ I/O thread too) SCHED_FIFO; a process
+    it starts afterwards (the labelling worker) at normal priority.  Run in a child process (the
+    test process keeps its policy); skipped without the privilege."""
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import os, sys, threading, zmq
+from reconstruct_node.__main__ import set_realtime
+ctx = zmq.Context.instance(); s = ctx.socket(zmq.PUB)  # the I/O thread exists now
+set_realtime(3)
+pols = {int(t): os.sched_getscheduler(int(t)) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0)
+        for t in os.listdir('/proc/self/task')}
+pid = os.fork()
+if pid == 0:
+    os._exit(0 if os.sched_getscheduler(0) == os.SCHED_OTHER else 3)
+_, st = os.waitpid(pid, 0)
+print(len(pols), all(p == os.SCHED_FIFO for p in pols.values()), os.waitstatus_to_exitcode(st))
+s.close(0); ctx.term()
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    if "Operation not permitted" in r.stderr:
+        pytest.skip("no privilege for SCHED_FIFO")
+    n, fifo, child = r.stdout.split()
+    assert int(n) >= 2 and fifo == "True" and child == "0"
