@@ -215,7 +215,7 @@ def run(args) -> int:
     from common.transport import Heartbeat, Publisher, install_signal_handlers
 
     from .cli import load_mask
-    from .pipeline import make_state, step
+    from .pipeline import after_publish, make_state, step
 
     if args.realtime and not 1 <= args.realtime <= 99:
         raise InputError(f"--realtime {args.realtime}: expected a priority 1-99 (0 = off)")
@@ -310,6 +310,7 @@ def run(args) -> int:
                     t_log.append(frame.t_ns)
                     read_log.append(t_hand - frame.t_ns)
                 hb.item(lat * 1e-6)
+                after_publish(state, frame)  # the detector's periodic estimate, after the send
             # housekeeping after the frame is out
             hb.state = src.state
             _status(hb, pub, state, trig)

@@ -3,7 +3,8 @@
 Shared by the node (:mod:`capture_node.__main__`) and ``lumocap detect``; testable without
 sockets.  Every frame of the source yields exactly one ``dots/<cam>`` message (SPEC §3); a frame
 of the wrong size or format is counted (``bad_frames``, status ``rejected``) and reported in the
-next message's ``dropped``, like a frame the source could not read.  Optional ``frame/<cam>``
+next message's ``dropped``, like a frame the source could not read.  Once a frame's messages are
+sent the caller runs :func:`after_publish` (upkeep kept off the frame's capture->publish).  Optional ``frame/<cam>``
 messages (gray8, ycrcb8 or jpeg) every ``frame_decimate``-th frame.
 """
 from __future__ import annotations
@@ -153,6 +154,16 @@ def encode_frame(state: CaptureState, frame: Frame) -> bytes:
                  encoding=state.frames, data=data)
     state.frame_seq += 1
     return msg
+
+
+def after_publish(state: CaptureState, frame: Frame) -> None:
+    """Upkeep of a frame that :func:`step` took, once its messages are sent (off the next
+    frame's capture->publish): the detector's periodic automatic background and threshold
+    estimate, from this frame, for the next (:meth:`Detector.refresh_background`).
+
+    A caller that skips it gets the same dots within the estimate's frame-to-frame noise (the
+    estimate is then made inside the due frame's ``step``, from that frame)."""
+    state.detector.refresh_background(frame.image)
 
 
 def step(state: CaptureState, frame: Frame, triggered: bool = False):

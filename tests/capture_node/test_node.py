@@ -14,7 +14,7 @@ import pytest
 
 from common.messages import decode
 from capture_node import spots
-from capture_node.pipeline import make_state, step
+from capture_node.pipeline import after_publish, make_state, step
 from capture_node.sources import Frame, LiveSource, decode_frame, open_source
 
 CHECKER = Path(__file__).resolve().parents[2] / ".." / "shared" / "tools" / "check_dots_stream.py"
@@ -48,6 +48,46 @@ def test_step_one_message_per_frame_and_counters():
     st, msgs = step(st, f4)
     m = decode(msgs[0][1], "dots")
     assert m["seq"] == 2 and m["dropped"] == 0 and m["trigger"] == 3
+
+
+def test_after_publish_runs_the_background_estimate_for_the_next_frame():
+    """The automatic background is estimated after a frame is sent (from it), not inside the
+    next due frame's step; the first frame is still estimated inline; without after_publish the
+    detector estimates inside step, as before."""
+    from capture_node.detect import BACKGROUND_EVERY, Detector, estimate_background
+
+    rng = np.random.default_rng(3)
+    frames = []
+    for k in range(2 * BACKGROUND_EVERY + 2):
+        img, _, _ = spots.render((120, 160), 4, rng, background_dn=10.0 + k)
+        frames.append(Frame(k, k, img, 0))
+    st = make_state("c1", 160, 120)  # automatic background and threshold
+    inline = make_state("c1", 160, 120)
+    calls = []
+    real = st.detector._update_background
+    st.detector._update_background = lambda f: (calls.append(len(calls)), real(f))
+    for k, f in enumerate(frames):
+        st, msgs = step(st, f)
+        inline, m2 = step(inline, f)
+        due_here = k % BACKGROUND_EVERY == 0
+        src = f if k == 0 else frames[k - 1] if due_here else None
+        if src is not None:  # the level in use for frame k came from this frame
+            bg, sigma = estimate_background(src.image)
+            assert st.detector.background_level == bg
+        if due_here:
+            assert inline.detector.background_level == estimate_background(f.image)[0]
+        ref = Detector(160, 120, threshold=st.detector.threshold_level,
+                       background=st.detector.background_level).detect(f.image)
+        np.testing.assert_array_equal(decode(msgs[0][1], "dots")["dots"], ref)
+        n_before = len(calls)
+        after_publish(st, f)
+        assert len(calls) - n_before == (1 if (k + 1) % BACKGROUND_EVERY == 0 else 0)
+    assert len(calls) == 1 + (len(frames) - 1) // BACKGROUND_EVERY
+    # a fixed background and threshold: nothing to estimate
+    fixed = make_state("c1", 160, 120, threshold=20.0, background=8.0)
+    for f in frames:
+        fixed, _ = step(fixed, f)
+        assert fixed.detector.refresh_background(f.image) is False
 
 
 def test_step_payload_is_the_schema_encoding_byte_for_byte():
