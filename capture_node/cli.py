@@ -53,7 +53,7 @@ def run_detect(args) -> dict:
     from common.config import load_config
     from common.sessions import SessionReader, SessionWriter, stream_filename
 
-    from .pipeline import make_state, step
+    from .pipeline import after_publish, make_state, step
     from .sources import open_source
 
     if not CAMERA_ID_RE.match(args.camera):
@@ -113,6 +113,8 @@ def run_detect(args) -> dict:
             frame.t_ns += t0_ns
             t1 = time.perf_counter()
             state, msgs = step(state, frame)
+            if msgs:
+                after_publish(state, frame)  # as the node does (after its send): the same dots
             if state.n_frames > 1:  # the first call loads the compiled kernels
                 t_det += time.perf_counter() - t1
             for tp, payload in msgs:
