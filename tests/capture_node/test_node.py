@@ -502,6 +502,72 @@ def test_sched_slice_keeps_nice_and_policy():
         assert out[2] == "200000"  # the EEVDF slice asked for
 
 
+_RT_CHILD = """
+import logging, os, sys, threading
+logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(levelname)s %(message)s")
+cap_eff = int([l for l in open("/proc/self/status") if l.startswith("CapEff")][0].split()[1], 16)
+go = threading.Event()
+th = threading.Thread(target=go.wait, daemon=True)
+th.start()
+import capture_node.__main__ as m
+m._set_realtime(10)
+print("RESULT", os.sched_getscheduler(0), os.sched_getscheduler(th.native_id),
+      os.sched_getparam(0).sched_priority, (cap_eff >> 23) & 1)
+go.set()
+"""
+
+
+def _realtime_child(rtprio: int):
+    """_set_realtime(10) in a child without CAP_SYS_NICE (dropped from root's bounding set) and
+    RLIMIT_RTPRIO = rtprio: (stdout lines, RESULT fields)."""
+    import ctypes
+    import resource
+
+    def pre():
+        resource.setrlimit(resource.RLIMIT_RTPRIO, (rtprio, rtprio))
+        if os.geteuid() == 0:  # root: no CAP_SYS_NICE after the exec
+            ctypes.CDLL(None, use_errno=True).prctl(24, 23, 0, 0, 0)  # PR_CAPBSET_DROP
+
+    cp = subprocess.run([sys.executable, "-c", _RT_CHILD], capture_output=True, text=True,
+                        timeout=60, preexec_fn=pre)
+    assert cp.returncode == 0, cp.stderr
+    res = [ln.split()[1:] for ln in cp.stdout.splitlines() if ln.startswith("RESULT")]
+    assert res, cp.stdout
+    return cp.stdout, [int(v) for v in res[0]]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO: Linux")
+def test_realtime_without_privilege_warns_and_runs_normal():
+    """--realtime without CAP_SYS_NICE or an RLIMIT_RTPRIO: a warning and normal priority for
+    every thread; the node goes on."""
+    try:
+        out, (pol, pol_thread, prio, has_cap) = _realtime_child(0)
+    except (subprocess.SubprocessError, OSError) as e:
+        pytest.skip(f"cannot set up the unprivileged child: {e}")
+    if has_cap:
+        pytest.skip("the child kept CAP_SYS_NICE")
+    assert (pol, pol_thread, prio) == (os.SCHED_OTHER, os.SCHED_OTHER, 0)
+    assert "WARNING --realtime 10:" in out and "the node runs at normal priority" in out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO: Linux")
+def test_realtime_with_rlimit_rtprio_runs_fifo_unprivileged():
+    """With RLIMIT_RTPRIO >= the priority (the deploy unit's LimitRTPRIO=10) a node without
+    CAP_SYS_NICE gets SCHED_FIFO for all its threads, without a warning."""
+    import resource
+
+    if resource.getrlimit(resource.RLIMIT_RTPRIO)[1] < 10 and os.geteuid() != 0:
+        pytest.skip("RLIMIT_RTPRIO hard limit below 10")
+    try:
+        out, (pol, pol_thread, prio, has_cap) = _realtime_child(10)
+    except subprocess.SubprocessError as e:  # e.g. a container without CAP_SYS_RESOURCE
+        pytest.skip(f"cannot raise RLIMIT_RTPRIO to 10 here: {e}")
+    if has_cap:
+        pytest.skip("the child kept CAP_SYS_NICE")
+    assert "WARNING" not in out
+    assert (pol, pol_thread, prio) == (os.SCHED_FIFO, os.SCHED_FIFO, 10)
+
+
 def test_node_bad_realtime_priority_exits_2(tmp_path):
     cp = subprocess.run([sys.executable, "-m", "capture_node", "--camera", "c1", "--source",
                          f"images:{tmp_path}/*.png", "--realtime", "200"],
