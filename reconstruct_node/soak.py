@@ -316,7 +316,9 @@ def log_counts(log: "_Log", cap: dict, reads, frames, cam_ids, t0_ns: int,
 def log_split(log: "_Log", cap: dict, reads, frames, cam_ids, t0_ns: int,
               t_stop: int) -> dict:
     """Every frame's latency split from the logs (ms, p50/p99 over the window's frames):
-    ``cameras_publish``: capture -> sent by each capture node; ``newest_camera_publish``:
+    ``cameras_publish``: capture -> sent by each capture node (its clock after the send
+    returned: a reader preempting it right after the send can read the message "before" it),
+    split into ``cameras_wake_up``, ``cameras_path`` and ``cameras_path_cpu``; ``newest_camera_publish``:
     capture -> the last of a frame's cameras sent; ``publish_to_read``: a message's send by its
     capture node -> its read by the node's loop (zmq, both processes' wake-ups, the node's
     busy time), per camera and for all; ``newest_publish_to_last_read``: the frame's last
@@ -337,9 +339,14 @@ def log_split(log: "_Log", cap: dict, reads, frames, cam_ids, t0_ns: int,
     fr = frames[np.isin(frames[:, 0], np.fromiter(newest, np.int64, len(newest)))]         if len(frames) and newest else frames[:0]
     t, last, sent = fr[:, 0], fr[:, 2], fr[:, 6]
     nw = np.array([newest[int(x)] for x in t], np.int64)
-    out = {"cameras_publish": {c: _p(a[(a[:, 0] + a[:, 1] >= t0_ns)
-                                       & (a[:, 0] + a[:, 1] < t_stop), 1] * ms)
-                               for c, a in sorted(cap.items()) if len(a)},
+    win = {c: a[(a[:, 0] + a[:, 1] >= t0_ns) & (a[:, 0] + a[:, 1] < t_stop)]
+           for c, a in sorted(cap.items()) if len(a)}
+    out = {"cameras_publish": {c: _p(a[:, 1] * ms) for c, a in win.items()},
+           # of it: due -> frame in hand (the capture loop's wake-up), in hand -> sent (the
+           # frame's path, wall) and that path's CPU (wall - CPU: waiting for a core)
+           "cameras_wake_up": {c: _p(a[:, 2] * ms) for c, a in win.items()},
+           "cameras_path": {c: _p((a[:, 1] - a[:, 2]) * ms) for c, a in win.items()},
+           "cameras_path_cpu": {c: _p(a[:, 3] * ms) for c, a in win.items()},
            "newest_camera_publish": _p((nw - t) * ms),
            "publish_to_read": {c: _p(v) for c, v in per_cam.items()},
            "publish_to_read_all": _p([x for v in per_cam.values() for x in v]),

@@ -100,9 +100,11 @@ def _soak_logs():
     from reconstruct_node.soak import _Log
 
     t = [10**18 + k * 16_666_667 for k in range(5)]
-    # capture logs: t_ns, capture->publish ns (+ two unused columns)
-    cap = {"a": np.array([[x, (1 + k % 2) * MS, 0, 0] for k, x in enumerate(t)], np.int64),
-           "b": np.array([[x, 2 * MS, 0, 0] for k, x in enumerate(t) if k != 2], np.int64)}
+    # capture logs: t_ns, capture->publish, capture->frame in hand, path CPU (ns)
+    cap = {"a": np.array([[x, (1 + k % 2) * MS, MS // 4, MS // 2] for k, x in enumerate(t)],
+                         np.int64),
+           "b": np.array([[x, 2 * MS, MS, MS // 2] for k, x in enumerate(t) if k != 2],
+                         np.int64)}
     t0_ns, t_stop = t[1], t[4]  # frame 0 sent before the window, frame 4 after it
     # the node read every message 0.5 ms after its send except b's frame 3 (never read)
     reads, frames = [], []
@@ -142,6 +144,9 @@ def test_soak_splits_each_frames_latency_from_the_logs():
     assert s["cameras_publish"]["a"]["n"] == 3 and s["cameras_publish"]["b"]["n"] == 2
     assert s["cameras_publish"]["b"]["p50"] == 2.0
     assert s["cameras_publish"]["a"]["p50"] == 2.0  # frames 1 and 3 2 ms, frame 2 1 ms
+    assert s["cameras_wake_up"]["b"]["p50"] == 1.0 and s["cameras_path"]["b"]["p50"] == 1.0
+    assert s["cameras_path"]["a"]["p50"] == 1.75 and s["cameras_path_cpu"]["a"]["n"] == 3
+    assert s["cameras_path_cpu"]["a"]["p99"] == 0.5
     assert s["publish_to_read_all"] == {"p50": 0.5, "p99": 0.5, "n": 4}
     assert s["publish_to_read"]["b"]["n"] == 1
     # frames 1, 2, 3: newest camera sent after 2, 1, 2 ms
