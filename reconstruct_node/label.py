@@ -25,7 +25,9 @@ the same label.  Labelling therefore decides, for each thread, which of the
   distances to the present labelled markers, over the most rigid partners
   (smallest standard deviation); a minimum-cost assignment over all new
   threads of the frame, accepted only below ``max_cost`` and with a margin
-  over the next-best label;
+  over the next-best label; a foot label not yet established also needs the
+  foot's geometry (toe in front of the ankle; a lone point: the shank's
+  rigid distance to its knee, ``foot_geometry``);
 * **left/right swaps**: each frame every L/R pair present is tested against
   its swap; a swap that fits better by ``swap_factor`` for ``swap_frames``
   consecutive frames is repaired; a pair with only one label present is tested
@@ -107,6 +109,17 @@ class LabelRules:
     # min_samples frames, cost below max_cost) swap_factor times better, swap_frames tests
     # in a row
     mirror_relabel: bool = True
+    # a foot label (ANK, TOE) not yet established (labelled in < min_samples frames: its cost
+    # comes from mirrored statistics of a short window) is given to a new thread only when
+    # the geometry agrees: with the other foot marker of that side present, the toe in front
+    # of the ankle along the trunk's forward direction and not above it by more than
+    # foot_rise_m; alone, only with its knee present and the point below it, as the ankle
+    # once it kept the shank's distance to the knee for foot_frames frames, as the toe once
+    # it was clearly off that distance (Labeller._knee_test); a lone ankle and a lone toe
+    # are otherwise told apart only by distances to the rest
+    foot_geometry: bool = True
+    foot_rise_m: float = 0.05
+    foot_frames: int = 20  # frames a lone point keeps the shank's distance to be an ankle
 
 
 def _d(a, b):
@@ -386,6 +399,8 @@ def anatomy_labels(xyz_m: np.ndarray, start_pose: str = "auto", max_missing: int
 
 
 _LR = np.array(LR_PAIRS, dtype=np.int64)
+#: the foot labels (ankles and toes): a lone one is told from the other only by geometry
+_FOOT = frozenset(MI[n] for n in ("LANK", "RANK", "LTOE", "RTOE"))
 
 
 class _FrameCache:
@@ -493,6 +508,7 @@ class Labeller:
         self._last_try = None
         self._pending = None  # (frame, {thread: label}) of a labelling with gaps to confirm
         self._last_try_full = None
+        self._foot_ev: dict = {}  # lone foot thread -> [frames, at the shank's length, off it]
         _lk.warm_up()  # the step's kernels compiled / loaded now, not on a live frame
 
     def try_init(self, t: int, tids: np.ndarray, xyz: np.ndarray, confirmed: bool = False,
@@ -645,6 +661,7 @@ class Labeller:
         cost = c.T  # (U, len(free)); bor: per free label
         fin = np.where(np.isfinite(cost), cost, 1e9)
         rows, cols = linear_sum_assignment(fin)
+        acc = []
         for i, j in zip(rows, cols):
             c = cost[i, j]
             if not c < (r.mirror_max_cost if bor[j] else r.max_cost):
@@ -652,11 +669,93 @@ class Labeller:
             alt = np.delete(cost[i], j)
             if alt.size and alt.min() < r.margin * c:
                 continue
+            acc.append((i, j, c))
+            lab[new[i]] = int(free[j])
+        if r.foot_geometry and acc:
+            bad = self._foot_refused(lab, fr.xyz, [new[i] for i, _, _ in acc], tids)
+            for p in bad:
+                lab[p] = -1
+            acc = [a for a in acc if new[a[0]] not in bad]
+        for i, j, c in acc:
             L = int(free[j])
             st.label_of[int(tids[new[i]])] = L
-            lab[new[i]] = L
             st.events.append({"frame": int(t), "event": "label", "label": MARKERS[L],
                               "thread": int(tids[new[i]]), "cost": float(c)})
+
+    def _stat(self, a: int, b: int):
+        """Mean and standard deviation of the a-b distance: own statistics, else mirrored
+        (as the costs), None when neither has min_samples."""
+        r = self.rules
+        st = self.state
+        for x, y in ((a, b), (MIRROR[a], MIRROR[b])):
+            n = st.n[x, y]
+            if n >= r.min_samples:
+                mu = st.s1[x, y] / n
+                sd = np.sqrt(max(st.s2[x, y] / n - mu * mu, 0.0))
+                return mu, max(sd, r.std_floor_m)
+        return None
+
+    def _knee_test(self, u: int, L: int, A: int, K: int, d: float) -> bool:
+        """A lone foot point (thread u) as foot label L, from its distance d to the knee K
+        over the frames it has been a foot candidate: the knee-ankle distance is rigid (the
+        shank), the knee-toe distance changes with the ankle angle.  The ankle label A is
+        accepted once the point kept the shank's distance (|z| <= 3, own or mirrored
+        statistics) in each of ``foot_frames`` frames; the toe once it was clearly off it
+        (|z| > 5) in 3 frames and is off it now (|z| > 3).  (The short-window knee-toe
+        statistics are no test: their spread is far below the toe's over a gait cycle.)"""
+        r = self.rules
+        sa = self._stat(K, A)
+        if sa is None:
+            return False
+        z = abs(d - sa[0]) / sa[1]
+        acc = self._foot_ev.pop(u, None) or [0, 0, 0]
+        self._foot_ev[u] = acc  # most recent last
+        while len(self._foot_ev) > 64:
+            self._foot_ev.pop(next(iter(self._foot_ev)))
+        acc[0] += 1
+        acc[1] += z <= 3.0
+        acc[2] += z > 5.0
+        if L == A:
+            return acc[0] >= r.foot_frames and acc[1] == acc[0]
+        return acc[2] >= 3 and z > 3.0
+
+    def _foot_refused(self, lab: np.ndarray, xyz: np.ndarray, newly, tids) -> set:
+        """Points just given a foot label not yet established whose geometry disagrees
+        (``foot_geometry`` in :class:`LabelRules`; ``newly``: the points assigned this frame,
+        already in ``lab``)."""
+        r = self.rules
+        st = self.state
+        pos = np.full(M, -1)
+        ok = lab >= 0
+        pos[lab[ok]] = np.flatnonzero(ok)
+        fwd = None
+        for a, b in (("LSHO", "RSHO"), ("LHIP", "RHIP")):
+            if pos[MI[a]] >= 0 and pos[MI[b]] >= 0:
+                lv = xyz[pos[MI[a]]] - xyz[pos[MI[b]]]
+                lv = np.array([lv[0], lv[1], 0.0])
+                if np.linalg.norm(lv) > 1e-6:
+                    fwd = np.cross(lv / np.linalg.norm(lv), [0.0, 0.0, 1.0])
+                    break
+        bad = set()
+        for p in newly:
+            L = int(lab[p])
+            if L not in _FOOT or st.n[L, L] >= r.min_samples:
+                continue
+            s_ = MARKERS[L][0]
+            A, T, K = MI[s_ + "ANK"], MI[s_ + "TOE"], MI[s_ + "KNE"]
+            O = T if L == A else A
+            if pos[O] >= 0:
+                pa, pt = xyz[pos[A]], xyz[pos[T]]
+                good = fwd is not None and (pt - pa) @ fwd > 0 \
+                    and pt[2] < pa[2] + r.foot_rise_m
+            elif pos[K] >= 0 and xyz[p, 2] < xyz[pos[K], 2]:
+                good = self._knee_test(int(tids[p]), L, A, K,
+                                       float(np.linalg.norm(xyz[p] - xyz[pos[K]])))
+            else:
+                good = False
+            if not good:
+                bad.add(int(p))
+        return bad
 
     def _swaps(self, t: int, tids: np.ndarray, lab: np.ndarray, fr: "_FrameCache") -> None:
         """Left/right swaps: each L/R pair present against its swap (all pairs at once); with

@@ -278,6 +278,7 @@ class LiveReconstructor:
             self.labeller._swap_run[:] = 0
             self.labeller._last_try = self.labeller._last_try_full = None
             self.labeller._pending = None
+            self.labeller._foot_ev.clear()
             self._poor = 0
 
     def _submit(self, t: int, tids, xyz, confirmed: bool) -> None:
