@@ -302,6 +302,11 @@ def warm_up() -> None:
     residual_support(m, np.ones((2, 1)))
     triple_candidates(P, c3, np.zeros(1, np.int64), np.zeros((1, 2)), D[0], 0.01)
     any_pair_within(np.ones((2, 3)), 0.01)
+    i1 = np.zeros(1, np.int64)
+    build_candidates(2, i1, np.zeros(2, np.int64), np.arange(2), np.zeros(2, np.bool_), i1,
+                     np.zeros((2, 2)), np.ones((2, 3)), P, np.full((1, 2), -1, np.int64),
+                     np.zeros((1, 3)), 0)
+    segments_conflict(i1, i1, i1, i1, np.ones(1, np.int64))
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -995,4 +1000,176 @@ def any_pair_within(xyz, lim):
             d2 = xyz[i, 2] - xyz[j, 2]
             if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < lim:
                 return True
+    return False
+
+
+@njit(cache=True, error_model="numpy")
+def build_candidates(C, tids, row_tid, row_cam, started_row, pred_tids, xy_all, d_all, Rt,
+                     ckeys, cX, nc):
+    """The grouper's candidates of one check, with their unrefined B.28 points.
+
+    ``tids (P,)``: the candidates' threads; ``row_tid (N,)`` / ``row_cam (N,)``: thread and
+    camera of every dot row of the frame (``xy_all (N, 2)``, ``d_all (N, 3)``);
+    ``started_row (N,)``: the dot's segment started lately; ``pred_tids``: threads with a
+    jump prediction.  The triangulation cache of the frame is ``ckeys[:nc]`` (the dot row of
+    each camera of a triangulated candidate, -1 where none) and ``cX[:nc]`` its points: a
+    candidate with the same rows is not triangulated again, the others are (eq. B.28 per
+    point, :func:`triangulate_nview_nb`'s arithmetic) and appended (capacity: ``nc + P``).
+    Returns ``X (C, P, 2)``, ``D (C, P, 3)``, ``mask``, ``held`` (as
+    :func:`gather_candidates`), ``recent`` (candidates in ``pred_tids`` holding a lately
+    started segment, ascending), ``X0 (P, 3)`` and the new ``nc``.  Reference:
+    :func:`build_candidates_ref`."""
+    P = tids.shape[0]
+    N = row_tid.shape[0]
+    X = np.full((C, P, 2), np.nan)
+    D = np.full((C, P, 3), np.nan)
+    held = np.zeros((C, P), np.bool_)
+    rows = np.full((P, C), -1, np.int64)
+    is_recent = np.zeros(P, np.bool_)
+    for p in range(P):
+        u = tids[p]
+        started = False
+        for i in range(N):
+            if row_tid[i] != u:
+                continue
+            c = row_cam[i]
+            rows[p, c] = i
+            held[c, p] = True
+            X[c, p, 0] = xy_all[i, 0]
+            X[c, p, 1] = xy_all[i, 1]
+            D[c, p, 0] = d_all[i, 0]
+            D[c, p, 1] = d_all[i, 1]
+            D[c, p, 2] = d_all[i, 2]
+            if started_row[i]:
+                started = True
+        if started:
+            for q in range(pred_tids.shape[0]):
+                if pred_tids[q] == u:
+                    is_recent[p] = True
+                    break
+    mask = np.zeros((C, P), np.bool_)
+    for c in range(C):
+        for p in range(P):
+            mask[c, p] = np.isfinite(X[c, p, 0])
+    X0 = np.empty((P, 3))
+    A = np.zeros((4, 4))
+    zero = np.zeros(3)
+    n0 = nc
+    for p in range(P):
+        hit = -1
+        for k in range(n0):
+            same = True
+            for c in range(C):
+                if ckeys[k, c] != rows[p, c]:
+                    same = False
+                    break
+            if same:
+                hit = k
+                break
+        if hit >= 0:
+            for j in range(3):
+                X0[p, j] = cX[hit, j]
+            continue
+        # triangulate_nview_nb's loop body for this point
+        Xa = _solve_point_nb(Rt, X, mask, p, zero, A)
+        out0, out1, out2 = np.nan, np.nan, np.nan
+        two = True
+        if not (np.isfinite(Xa[0]) and np.isfinite(Xa[1]) and np.isfinite(Xa[2])):
+            if np.isnan(Xa[0]):
+                two = False  # fewer than two views
+            else:
+                Xa = zero
+        if two:
+            Xb = _solve_point_nb(Rt, X, mask, p, Xa, A)
+            out0, out1, out2 = Xb[0], Xb[1], Xb[2]
+        X0[p, 0] = out0
+        X0[p, 1] = out1
+        X0[p, 2] = out2
+        for c in range(C):
+            ckeys[nc, c] = rows[p, c]
+        cX[nc, 0] = out0
+        cX[nc, 1] = out1
+        cX[nc, 2] = out2
+        nc += 1
+    recent = np.flatnonzero(is_recent)
+    return X, D, mask, held, recent, X0, nc
+
+
+def build_candidates_ref(C, tids, row_tid, row_cam, started_row, pred_tids, xy_all, d_all, Rt,
+                         ckeys, cX, nc):
+    """numpy reference of :func:`build_candidates` (the grouper's former per-thread loop:
+    :func:`gather_candidates_ref`, a dict cache by dot rows, :func:`triangulate_nview_nb` of
+    the misses)."""
+    tids = [int(u) for u in tids]
+    row_tid = np.asarray(row_tid)
+    pset = set(int(u) for u in pred_tids)
+    cs, ps, ix, recent, keys = [], [], [], [], []
+    for p, u in enumerate(tids):
+        rows = np.flatnonzero(row_tid == u)
+        cs += [int(row_cam[i]) for i in rows]
+        ps += [p] * len(rows)
+        ix += rows.tolist()
+        key = np.full(C, -1, np.int64)
+        key[np.asarray(row_cam)[rows]] = rows
+        keys.append(tuple(key.tolist()))
+        if u in pset and np.asarray(started_row)[rows].any():
+            recent.append(p)
+    X, D, mask, held = gather_candidates_ref(C, len(tids), np.array(cs, np.int64),
+                                             np.array(ps, np.int64), np.array(ix, np.int64),
+                                             xy_all, d_all)
+    cache = {tuple(ckeys[k].tolist()): cX[k] for k in range(nc)}
+    X0 = np.empty((len(tids), 3))
+    miss = []
+    for p, k in enumerate(keys):
+        v = cache.get(k)
+        if v is None:
+            miss.append(p)
+        else:
+            X0[p] = v
+    if miss:
+        ok = np.isfinite(X[:, miss]).all(axis=2) & mask[:, miss]
+        Xm = triangulate_nview_nb(Rt, np.ascontiguousarray(X[:, miss]), np.ascontiguousarray(ok))
+        X0[miss] = Xm
+        for j, p in enumerate(miss):
+            ckeys[nc] = keys[p]
+            cX[nc] = Xm[j]
+            nc += 1
+    return X, D, mask, held, np.array(recent, np.int64), X0, nc
+
+
+@njit(cache=True, error_model="numpy")
+def segments_conflict(A, B, cam, t0, n):
+    """Whether a segment of ``A`` and one of ``B`` (segment ids) of one camera overlap in time;
+    ``cam``, ``t0``, ``n``: camera, first frame and dot count of every segment id (the
+    grouper's thread-conflict test).  Reference: :func:`segments_conflict_ref`."""
+    for i in range(A.shape[0]):
+        sa = A[i]
+        ca = cam[sa]
+        a = t0[sa]
+        b = a + n[sa] - 1
+        for j in range(B.shape[0]):
+            sb = B[j]
+            if cam[sb] != ca:
+                continue
+            a0 = t0[sb]
+            b0 = a0 + n[sb] - 1
+            if a0 <= b and a <= b0:
+                return True
+    return False
+
+
+def segments_conflict_ref(A, B, cam, t0, n):
+    """Plain-Python reference of :func:`segments_conflict` (the grouper's former loop)."""
+    by_cam: dict = {}
+    for s in A:
+        a = int(t0[s])
+        by_cam.setdefault(int(cam[s]), []).append((a, a + int(n[s]) - 1))
+    for s in B:
+        iv = by_cam.get(int(cam[s]))
+        if iv:
+            a0 = int(t0[s])
+            b0 = a0 + int(n[s]) - 1
+            for a, b in iv:
+                if a0 <= b and a <= b0:
+                    return True
     return False

@@ -48,10 +48,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._kernels import (any_pair_within, attach_choices, check_geometry, drop_outliers_nb,
-                       gather_candidates, ghost_candidates, lone_ray_distances, refine_nview_nb,
-                       residual_support, safe_pairs_nb, triangulate_nview_nb, triple_candidates,
-                       two_ray_error_matrix, two_ray_error_stats)
+from ._kernels import (any_pair_within, attach_choices, build_candidates, check_geometry,
+                       drop_outliers_nb, ghost_candidates, lone_ray_distances, refine_nview_nb,
+                       residual_support, safe_pairs_nb, segments_conflict, triangulate_nview_nb,
+                       triple_candidates, two_ray_error_matrix, two_ray_error_stats)
 from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
 
 
@@ -121,6 +121,11 @@ class SegmentTable:
         self.dirs: dict[int, list] = {}
         self.xy: dict[int, list] = {}
         self._arr: dict[int, np.ndarray] = {}
+        # camera, first frame and dot count by segment id (ids are small, increasing, never
+        # reused), for the kernels: the same values as cam, t0 and len(dirs)
+        self.cam_a = np.zeros(64, np.int64)
+        self.t0_a = np.zeros(64, np.int64)
+        self.n_a = np.zeros(64, np.int64)
         # rows of forgotten segments, freed a few per add() (freeing thousands of row views
         # at once cost 3-5 ms in the frame that forgot them); the more are waiting, the more
         # each add() frees, so the list stays bounded however fast segments end
@@ -128,6 +133,19 @@ class SegmentTable:
 
     def add(self, t: int, cam: int, sids: np.ndarray, xy: np.ndarray, dirs: np.ndarray) -> None:
         D, XY = self.dirs, self.xy
+        if len(sids):
+            ids = np.asarray(sids, np.int64)
+            top = int(ids.max())
+            if top >= len(self.n_a):
+                cap = max(2 * len(self.n_a), top + 1)
+                for k in ("cam_a", "t0_a", "n_a"):
+                    a = getattr(self, k)
+                    setattr(self, k, np.concatenate([a, np.zeros(cap - len(a), np.int64)]))
+            n = self.n_a[ids]
+            new = ids[n == 0]
+            self.t0_a[new] = t
+            self.cam_a[new] = cam
+            self.n_a[ids] = n + 1
         for s, d, x in zip(sids.tolist(), dirs, xy):
             ds = D.get(s)
             if ds is None:
@@ -248,20 +266,11 @@ class Grouper:
         if pa and pb and not pa.isdisjoint(pb):
             return True  # both were 3-D points in one frame: different markers
         tab = self.table
-        T0, DS, CAM = tab.t0, tab.dirs, tab.cam  # t1(s) = t0 + len(dirs) - 1, inlined
-        by_cam: dict[int, list] = {}
-        for s in self.members[ta]:
-            a = T0[s]
-            by_cam.setdefault(CAM[s], []).append((a, a + len(DS[s]) - 1))
-        for s in self.members[tb]:
-            iv = by_cam.get(CAM[s])
-            if iv:
-                a0 = T0[s]
-                b0 = a0 + len(DS[s]) - 1
-                for a, b in iv:
-                    if a0 <= b and a <= b0:
-                        return True
-        return False
+        ma, mb = self.members[ta], self.members[tb]
+        # kernel (reference segments_conflict_ref: the former loop over the two sets)
+        return segments_conflict(np.fromiter(ma, np.int64, len(ma)),
+                                 np.fromiter(mb, np.int64, len(mb)), tab.cam_a, tab.t0_a,
+                                 tab.n_a)
 
     def _merge(self, ta: int, tb: int, merged: list) -> int:
         if ta == tb:
@@ -406,17 +415,13 @@ class Grouper:
         merged: list = []
         self._cur_xy = xy
         # present dots: sid -> (cam, k)
-        where: dict[int, tuple[int, int]] = {}
-        row: dict[int, int] = {}  # sid -> row in xy_all / d_all
+        where: dict[int, tuple[int, int]] = {}  # in row order of xy_all / d_all
         thread_of = self.thread_of
-        base = 0
         for c in range(self.C):
             for k, s in enumerate(sids[c].tolist()):
                 where[s] = (c, k)
-                row[s] = base + k
                 if s not in thread_of:
                     self._new_thread(s)
-            base += len(sids[c])
         n_dots = len(where)
 
         def groups():
@@ -437,47 +442,36 @@ class Grouper:
                     d[c] = s
             return g
 
-        # every dot of the frame in one array (row[s]): one gather per build
+        # every dot of the frame in one array (rows in the order of where)
         xy_all = np.concatenate([np.asarray(a, float).reshape(-1, 2) for a in xy])
         d_all = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a in dirs])
-        # B.28 of the candidates triangulated so far this frame, by their dots' rows: a
-        # candidate unchanged since the last check is not triangulated again
-        tri_cache: dict[tuple, np.ndarray] = {}
-
-        started = {s for s in where if self.table.t0[s] >= t - 3}  # segments started lately
+        row_sid = list(where)  # the frame's segments in row order
+        row_cam = np.array([c for c, _ in where.values()], np.int64)
+        T0 = self.table.t0
+        started_row = np.array([T0[s] >= t - 3 for s in row_sid], np.bool_)  # started lately
+        # B.28 of the candidates triangulated so far this frame, by their dots' rows (ckeys,
+        # -1 where a camera has none): a candidate unchanged since the last check is not
+        # triangulated again
+        cache = [np.full((max(16, n_dots), self.C), -1, np.int64), np.empty((max(16, n_dots), 3)),
+                 0]
 
         def build(tids: list[int], g: dict):
-            """Candidate arrays X, D, mask of threads ``tids`` and which may have jumped."""
-            cs, ps, ix, recent, keys = [], [], [], [], []
-            for p, tid in enumerate(tids):
-                d = g[tid]
-                rows = [row[s] for s in d.values()]
-                cs += d
-                ps += [p] * len(rows)
-                ix += rows
-                keys.append(tuple(rows))
-                if tid in pred and not started.isdisjoint(d.values()):
-                    recent.append(p)  # only a recently joined ray is suspect
-            X, D, mask, held = gather_candidates(self.C, len(tids), np.array(cs, np.int64),
-                                                 np.array(ps, np.int64), np.array(ix, np.int64),
-                                                 xy_all, d_all)
+            """Candidate arrays X, D, mask of threads ``tids`` and which may have jumped (kernel
+            :func:`~reconstruct_node._kernels.build_candidates`): a candidate's dots are the
+            frame's dots of its thread (``g[tid]`` is exactly those for a candidate)."""
+            ckeys, cX, nc = cache
+            P = len(tids)
+            if nc + P > len(ckeys):
+                cap = 2 * (nc + P)
+                ckeys = np.concatenate([ckeys, np.full((cap - len(ckeys), self.C), -1, np.int64)])
+                cX = np.concatenate([cX, np.empty((cap - len(cX), 3))])
+            X, D, mask, held, recent, X0, nc = build_candidates(
+                self.C, np.array(tids, np.int64),
+                np.array([thread_of[s] for s in row_sid], np.int64), row_cam, started_row,
+                pred_tids, xy_all, d_all, self.Rt, ckeys, cX, nc)
+            cache[:] = [ckeys, cX, nc]
             self._held = held
-            # unrefined B.28 points: from the cache, the others triangulated now (per point, so
-            # the same numbers as triangulating all)
-            X0 = np.empty((len(tids), 3))
-            miss = []
-            for p, k in enumerate(keys):
-                v = tri_cache.get(k)
-                if v is None:
-                    miss.append(p)
-                else:
-                    X0[p] = v
-            if miss:
-                Xm = _tri(self.Rt, X[:, miss], mask[:, miss])
-                X0[miss] = Xm
-                for j, p in enumerate(miss):
-                    tri_cache[keys[p]] = Xm[j]
-            return X, D, mask, recent, X0
+            return X, D, mask, recent.tolist(), X0
 
         def check(tids: list[int], g: dict, refine: bool):
             """Triangulate candidates, expelling bad members; returns (tids, X, D, xyz)."""
@@ -533,6 +527,7 @@ class Grouper:
         pred = {u: x for u, x in zip(ptids, ppos)
                 if len(self.history[u]) >= 2 and self.history[u][-1][0] == t - 1
                 and self.history[u][-2][0] == t - 2}
+        pred_tids = np.array(list(pred), np.int64)
         g = groups()
         est = [tid for tid, d in g.items() if len(d) >= 2]
         est, X, D, xyz, _ = check(est, g, refine=False)

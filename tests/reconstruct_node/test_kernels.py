@@ -381,3 +381,77 @@ def test_any_pair_within_matches_reference():
         assert any_pair_within(xyz, 0.03) == ref
         seen.add(ref)
     assert seen == {True, False}
+
+
+def test_build_candidates_matches_reference():
+    """The grouper's candidate build (dots of each thread, jump suspects, triangulation cache)."""
+    from common.sim.rig import default_rig
+    from reconstruct_node._kernels import build_candidates, build_candidates_ref
+
+    cams = default_rig(4).cameras
+    Rt = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in cams])
+    rng = np.random.default_rng(11)
+    for P_true, n_extra in ((0, 3), (1, 0), (12, 6)):
+        pts = rng.normal([0, 0, 1.0], [0.4, 0.4, 0.5], (P_true, 3))
+        row_tid, row_cam, xy = [], [], []
+        for p in range(P_true):
+            for c in rng.choice(4, int(rng.integers(1, 5)), replace=False):
+                q = Rt[c, :, :3] @ pts[p] + Rt[c, :, 3]
+                xy.append(q[:2] / q[2] + rng.normal(0, 1e-4, 2))
+                row_tid.append(100 + p)
+                row_cam.append(int(c))
+        for _ in range(n_extra):  # lone dots of threads that are not candidates
+            xy.append(rng.normal(0, 0.3, 2))
+            row_tid.append(int(rng.integers(500, 600)))
+            row_cam.append(int(rng.integers(0, 4)))
+        N = len(xy)
+        xy_all = np.array(xy, float).reshape(N, 2)
+        if N > 2:
+            xy_all[1] = np.nan  # a non-finite dot
+        d_all = rng.normal(size=(N, 3))
+        row_tid = np.array(row_tid, np.int64)
+        row_cam = np.array(row_cam, np.int64)
+        started = rng.random(N) < 0.3
+        pred = np.array([100 + p for p in range(0, P_true, 2)], np.int64)
+        tids = np.array([100 + p for p in rng.permutation(P_true)] + [999], np.int64)
+        state = {}
+        for impl, f in (("nb", build_candidates), ("ref", build_candidates_ref)):
+            ckeys = np.full((2 * len(tids) + 2, 4), -1, np.int64)
+            cX = np.zeros((2 * len(tids) + 2, 3))
+            # first build of half the candidates, then of all: the first half from the cache
+            out1 = f(4, tids[: len(tids) // 2], row_tid, row_cam, started, pred, xy_all, d_all,
+                     Rt, ckeys, cX, 0)
+            out2 = f(4, tids, row_tid, row_cam, started, pred, xy_all, d_all, Rt, ckeys, cX,
+                     out1[-1])
+            state[impl] = (out1, out2, ckeys, cX)
+        (a1, a2, ak, ax), (b1, b2, bk, bx) = state["nb"], state["ref"]
+        for u, v in zip(a1 + a2, b1 + b2):
+            np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+        n = a2[-1]
+        assert n == len(tids)  # every candidate triangulated once
+        np.testing.assert_array_equal(ak[:n], bk[:n])
+        np.testing.assert_array_equal(ax[:n], bx[:n])
+        X0 = a2[5]
+        # the points are B.28 of the candidates' dots, as triangulate_nview_nb
+        ok = np.isfinite(a2[0]).all(axis=2) & a2[2]
+        np.testing.assert_array_equal(X0, triangulate_nview_nb(Rt, a2[0], ok))
+        seen = (ok.sum(axis=0) >= 2)
+        assert np.isfinite(X0[seen]).all() and np.isnan(X0[~seen]).all()
+
+
+def test_segments_conflict_matches_reference():
+    from reconstruct_node._kernels import segments_conflict, segments_conflict_ref
+
+    rng = np.random.default_rng(5)
+    S = 300
+    cam = rng.integers(0, 4, S).astype(np.int64)
+    t0 = rng.integers(0, 500, S).astype(np.int64)
+    n = rng.integers(1, 40, S).astype(np.int64)
+    hits = 0
+    for _ in range(400):
+        A = rng.choice(S, int(rng.integers(0, 6)), replace=False).astype(np.int64)
+        B = rng.choice(S, int(rng.integers(0, 60)), replace=False).astype(np.int64)
+        got = segments_conflict(A, B, cam, t0, n)
+        assert got == segments_conflict_ref(A, B, cam, t0, n)
+        hits += got
+    assert 50 < hits < 350  # both answers exercised
