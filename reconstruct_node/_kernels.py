@@ -307,6 +307,8 @@ def warm_up() -> None:
                      np.zeros((2, 2)), np.ones((2, 3)), P, np.full((1, 2), -1, np.int64),
                      np.zeros((1, 3)), 0)
     segments_conflict(i1, i1, i1, i1, np.ones(1, np.int64))
+    attach_select(c3, P, np.zeros(1, np.int64), D[0], np.zeros((1, 2)), np.ones((1, 3)),
+                  np.zeros((2, 1, 2)), np.ones((2, 1, 3)), m, 0.007, 0.01, 0.0035)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -1173,3 +1175,88 @@ def segments_conflict_ref(A, B, cam, t0, n):
                 if a0 <= b and a <= b0:
                     return True
     return False
+
+
+@njit(cache=True, error_model="numpy")
+def _tri_point(Rt, xy, mask, p, A, zero):
+    """:func:`triangulate_nview_nb` of point ``p`` of ``xy (C, P, 2)`` alone (same arithmetic)."""
+    Xa = _solve_point_nb(Rt, xy, mask, p, zero, A)
+    out = np.full(3, np.nan)
+    if not (np.isfinite(Xa[0]) and np.isfinite(Xa[1]) and np.isfinite(Xa[2])):
+        if np.isnan(Xa[0]):
+            return out  # fewer than two views
+        Xa = zero
+    Xb = _solve_point_nb(Rt, xy, mask, p, Xa, A)
+    for j in range(3):
+        out[j] = Xb[j]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def attach_select(centers, Rt, cams, Dl, xyl, xyz, X, D, held, match_error_m, ambiguity_m,
+                  attach_m):
+    """The grouper's attach choice with its geometric test: :func:`attach_choices`, then, for
+    each lone ray ``i`` it allows, the candidate ``best[i]``'s dots (``X (C, P, 2)``,
+    ``D (C, P, 3)`` of the last check) with the lone dot ``xyl[i]`` / ``Dl[i]`` of camera
+    ``cams[i]`` added are triangulated (eq. B.28) and every ray must pass within
+    ``attach_m`` of the point (NaN distances ignored, as ``nanmax``).  Returns ``ok (L,)``,
+    ``best (L,)``.  Reference: :func:`attach_select_ref`."""
+    ok, best, _ = attach_choices(centers, cams, Dl, xyz, held, match_error_m, ambiguity_m)
+    C = X.shape[0]
+    xy1 = np.empty((C, 1, 2))
+    d1 = np.empty((C, 3))
+    m1 = np.zeros((C, 1), np.bool_)
+    A = np.zeros((4, 4))
+    zero = np.zeros(3)
+    for i in range(ok.shape[0]):
+        if not ok[i]:
+            continue
+        p = best[i]
+        for c in range(C):
+            xy1[c, 0, 0] = X[c, p, 0]
+            xy1[c, 0, 1] = X[c, p, 1]
+            for j in range(3):
+                d1[c, j] = D[c, p, j]
+        c = cams[i]
+        xy1[c, 0, 0] = xyl[i, 0]
+        xy1[c, 0, 1] = xyl[i, 1]
+        for j in range(3):
+            d1[c, j] = Dl[i, j]
+        for c in range(C):
+            m1[c, 0] = np.isfinite(xy1[c, 0, 0]) and np.isfinite(xy1[c, 0, 1])
+        Xc = _tri_point(Rt, xy1, m1, 0, A, zero)
+        seen = False
+        good = True
+        for c in range(C):
+            e = _ray_dist(centers, c, d1[c, 0], d1[c, 1], d1[c, 2], Xc)
+            if e != e:
+                continue
+            seen = True
+            if not e < attach_m:
+                good = False
+        ok[i] = seen and good
+    return ok, best
+
+
+def attach_select_ref(centers, Rt, cams, Dl, xyl, xyz, X, D, held, match_error_m, ambiguity_m,
+                      attach_m):
+    """numpy reference of :func:`attach_select` (the grouper's former inline code)."""
+    import warnings
+
+    from .triangulate import point_ray_distance
+
+    ok, best, _ = attach_choices_ref(centers, cams, Dl, xyz, held, match_error_m, ambiguity_m)
+    ok = np.array(ok, bool)
+    cand = np.flatnonzero(ok)
+    if len(cand) == 0:
+        return ok, np.asarray(best, np.int64)
+    xy_ = X[:, best[cand]].copy()
+    dd = D[:, best[cand]].copy()
+    xy_[cams[cand], np.arange(len(cand))] = xyl[cand]
+    dd[cams[cand], np.arange(len(cand))] = Dl[cand]
+    Xc = triangulate_nview_nb(Rt, xy_, np.isfinite(xy_).all(axis=2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        dm = np.nanmax(point_ray_distance(centers[:, None, :], dd, Xc[None]), axis=0)
+    ok[cand[~(dm < attach_m)]] = False
+    return ok, np.asarray(best, np.int64)

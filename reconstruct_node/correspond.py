@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._kernels import (any_pair_within, attach_choices, build_candidates, check_geometry,
+from ._kernels import (any_pair_within, attach_select, build_candidates, check_geometry,
                        drop_outliers_nb, ghost_candidates, lone_ray_distances, refine_nview_nb,
                        residual_support, safe_pairs_nb, segments_conflict, triangulate_nview_nb,
                        triple_candidates, two_ray_error_matrix, two_ray_error_stats)
@@ -447,6 +447,8 @@ class Grouper:
         d_all = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a in dirs])
         row_sid = list(where)  # the frame's segments in row order
         row_cam = np.array([c for c, _ in where.values()], np.int64)
+        self._row = {s: i for i, s in enumerate(row_sid)}
+        self._xy_all, self._d_all, self._row_cam = xy_all, d_all, row_cam
         T0 = self.table.t0
         started_row = np.array([T0[s] >= t - 3 for s in row_sid], np.bool_)  # started lately
         # B.28 of the candidates triangulated so far this frame, by their dots' rows (ckeys,
@@ -543,7 +545,8 @@ class Grouper:
             changed = False
             lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
             if lone and est:
-                changed |= self._attach(t, lone, where, dirs, g, est, xyz, self._held, merged)
+                changed |= self._attach(t, lone, where, dirs, g, est, xyz, self._held, merged,
+                                        X, D)
             lone = [d_[c] for tid, d_ in g.items() if len(d_) == 1 for c in d_]
             if rnd == 0 and len(lone) >= 2:
                 changed |= self._pair(t, lone, where, dirs, g, merged)
@@ -641,28 +644,19 @@ class Grouper:
             freed = True
         return freed
 
-    def _attach(self, t, lone, where, dirs, g, est, xyz, held, merged):
+    def _attach(self, t, lone, where, dirs, g, est, xyz, held, merged, X, D):
         r = self.rules
-        cams = np.array([where[s][0] for s in lone], dtype=np.int64)
-        D = np.stack([dirs[where[s][0]][where[s][1]] for s in lone])  # (L, 3)
+        rows = [self._row[s] for s in lone]
+        cams = self._row_cam[rows]
         # a candidate already holding a segment of that camera cannot take another (held: the
-        # members of the last check's candidates, which are est); per candidate and camera:
-        # the only lone dot near it
-        ok, best, d = attach_choices(self.centers, cams, D, np.ascontiguousarray(xyz, dtype=float),
-                                     held, r.match_error_m, r.ambiguity_m)
-        # with the dot added, every ray must pass within attach_m of the new point
-        cand = np.flatnonzero(ok)
-        if len(cand) == 0:
+        # members of the last check's candidates, which are est, X, D); per candidate and
+        # camera: the only lone dot near it; with the dot added, every ray must pass within
+        # attach_m of the new point (kernel; reference attach_select_ref)
+        ok, best = attach_select(self.centers, self.Rt, cams, self._d_all[rows],
+                                 self._xy_all[rows], np.ascontiguousarray(xyz, dtype=float), X, D,
+                                 held, r.match_error_m, r.ambiguity_m, r.attach_m)
+        if not ok.any():
             return False
-        xy_ = np.full((self.C, len(cand), 2), np.nan)
-        dd = np.full((self.C, len(cand), 3), np.nan)
-        for n_, i in enumerate(cand):
-            for c, s_ in list(g[est[best[i]]].items()) + [(int(cams[i]), lone[i])]:
-                xy_[c, n_] = self._xy_of(s_, where)
-                dd[c, n_] = dirs[c][where[s_][1]]
-        Xc = _tri(self.Rt, xy_)
-        dm = np.nanmax(point_ray_distance(self.centers[:, None, :], dd, Xc[None]), axis=0)
-        ok[cand[~(dm < r.attach_m)]] = False
         linked = False
         for i in np.flatnonzero(ok):
             s = lone[i]

@@ -455,3 +455,55 @@ def test_segments_conflict_matches_reference():
         assert got == segments_conflict_ref(A, B, cam, t0, n)
         hits += got
     assert 50 < hits < 350  # both answers exercised
+
+
+def test_attach_select_matches_reference():
+    """The attach choice with its re-triangulation test, against the numpy code it replaced."""
+    from reconstruct_node._kernels import attach_select, attach_select_ref
+
+    cams = _cams(dist=(0, 0, 0, 0, 0))
+    Rt = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in cams])
+    centers = np.stack([c.center_m for c in cams])
+    counts = {"ok": 0, "refused": 0}
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        P = int(rng.integers(1, 14))
+        pts = rng.uniform([-1, -1, 0.1], [1, 1, 1.9], (P, 3))
+
+        def project(c, x):
+            q = Rt[c, :, :3] @ x + Rt[c, :, 3]
+            return q[:2] / q[2]
+
+        held = rng.random((4, P)) > 0.45
+        held[:2, 0] = True
+        X = np.full((4, P, 2), np.nan)
+        D = np.full((4, P, 3), np.nan)
+        for c in range(4):
+            for p in np.flatnonzero(held[c]):
+                X[c, p] = project(c, pts[p]) + rng.normal(0, 2e-4, 2)
+                d = pts[p] - centers[c]
+                D[c, p] = d / np.linalg.norm(d)
+        if P > 2:
+            X[int(np.flatnonzero(held[:, 2])[0]) if held[:, 2].any() else 0, 2] = np.nan
+        mask = np.isfinite(X[..., 0])
+        xyz = triangulate_nview_nb(Rt, X, mask)
+        L = int(rng.integers(1, 10))
+        lc = rng.integers(0, 4, L).astype(np.int64)
+        tgt = rng.integers(0, P, L)
+        lp = pts[tgt] + rng.normal(0, 0.003, (L, 3))  # some too far for attach_m
+        lp[rng.random(L) < 0.2] += rng.normal(0, 0.3, 3)
+        xyl = np.array([project(int(c), x) for c, x in zip(lc, lp)]).reshape(L, 2)
+        Dl = lp - centers[lc]
+        Dl /= np.linalg.norm(Dl, axis=1, keepdims=True)
+        for me, amb, att in ((0.007, 0.01, 0.0035), (0.05, 0.06, 0.02), (0.05, 0.06, 1e-4)):
+            got = attach_select(centers, Rt, lc, Dl, xyl, np.ascontiguousarray(xyz), X, D,
+                                held, me, amb, att)
+            ref = attach_select_ref(centers, Rt, lc, Dl, xyl, np.ascontiguousarray(xyz), X, D,
+                                    held, me, amb, att)
+            np.testing.assert_array_equal(got[0], ref[0])
+            np.testing.assert_array_equal(got[1], ref[1])
+            from reconstruct_node._kernels import attach_choices
+            pre = attach_choices(centers, lc, Dl, np.ascontiguousarray(xyz), held, me, amb)[0]
+            counts["ok"] += int(got[0].sum())
+            counts["refused"] += int((pre & ~got[0]).sum())
+    assert counts["ok"] > 0 and counts["refused"] > 0  # both outcomes of the geometric test
