@@ -227,21 +227,42 @@ class ReconstructNode:
         return out
 
 
-def set_realtime(prio: int) -> None:
-    """SCHED_FIFO at ``prio`` for every thread of this process (the kernel's RT throttling
-    still leaves 5 % of each CPU to the rest), reset on fork (a worker started later runs at
-    normal priority); without the privilege: a warning, the node goes on."""
+def set_realtime(prio: int) -> bool:
+    """SCHED_FIFO at ``prio`` for the threads of this process, reset on fork (a worker process started
+    from it later runs at normal priority) and, when that is permitted, for the ZeroMQ threads
+    the context starts with its first socket (ZMQ_THREAD_SCHED_POLICY / PRIORITY: each sets
+    its own at its start; changing a ZeroMQ thread's policy from outside while it starts makes
+    libzmq abort).  Call it before the first socket.  The kernel's RT throttling still leaves
+    5 % of each CPU to the rest.  Without the privilege: a warning, False, the node goes on at
+    normal priority."""
     if not hasattr(os, "sched_setscheduler"):
         log.warning("--realtime: not supported on this platform")
-        return
+        return False
     policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
     try:
-        for tid in (int(t) for t in os.listdir("/proc/self/task")):
-            os.sched_setscheduler(tid, policy, os.sched_param(prio))
+        os.sched_setscheduler(0, policy, os.sched_param(prio))
     except (OSError, ValueError) as e:
         log.warning("--realtime %d: %s (the node runs at normal priority)", prio, e)
-        return
-    log.info("SCHED_FIFO %d for %d threads", prio, len(os.listdir("/proc/self/task")))
+        return False
+    # the threads already there (numpy's BLAS pool, ...), not ZeroMQ's (never touched from
+    # outside; they exist only when a socket was made before this call)
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                if f.read().startswith("ZMQbg"):
+                    continue
+            os.sched_setscheduler(int(tid), policy, os.sched_param(prio))
+        except (OSError, ValueError):
+            pass  # a thread that ended meanwhile
+    import zmq
+
+    from common.transport import context
+
+    ctx = context()
+    ctx.set(zmq.THREAD_SCHED_POLICY, os.SCHED_FIFO)
+    ctx.set(zmq.THREAD_PRIORITY, prio)
+    log.info("SCHED_FIFO %d for the loop and the ZeroMQ threads", prio)
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -255,8 +276,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="scheduling niceness of the node (negative: ahead of batch work on a "
                     "shared machine; needs the privilege, e.g. systemd Nice=); 0 leaves it")
     ap.add_argument("--realtime", type=int, default=0, metavar="PRIO",
-                    help="SCHED_FIFO at PRIO (1-99) for the node's threads, its ZeroMQ I/O "
-                    "thread included (needs the privilege, e.g. systemd CPUSchedulingPolicy=); "
+                    help="SCHED_FIFO at PRIO (1-99) for the node's loop and its ZeroMQ I/O "
+                    "thread (needs the privilege, e.g. systemd CPUSchedulingPolicy=); "
                     "the labelling worker stays at normal priority; 0 (default): off")
     ap.add_argument("--no-prepare-ahead", action="store_true",
                     help="do not do the 2-D part of the cameras already in while a frame waits "
@@ -295,13 +316,12 @@ def main(argv: list[str] | None = None) -> int:
             os.setpriority(os.PRIO_PROCESS, 0, args.nice)
         except OSError as e:
             log.warning("cannot set niceness %d: %s", args.nice, e)
+    if args.realtime:  # before the first socket: the ZeroMQ threads start with it
+        set_realtime(args.realtime)
     stop = install_signal_handlers()
     pub = Publisher(args.publish or sec.publish, bind=sec.bind or None)
     sub = Subscriber([c.publish for c in cfg.cameras if c.id in node.asm.index],
                      [f"dots/{c}" for c in node.asm.cam_ids])
-    if args.realtime:
-        # after the sockets: the context's I/O thread exists now and gets it too
-        set_realtime(args.realtime)
     hb = Heartbeat("reconstruct", "reconstruct")
     hb.state = "running"
     log.info("subscribed to %d cameras, publishing markers/%s on %s", len(node.asm.cam_ids),

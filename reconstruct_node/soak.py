@@ -249,7 +249,8 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
                 p.kill()
                 p.wait(5)
         sub.close()
-    out = {"source": "capture", "watch_dots": bool(args.watch_dots)}
+    out = {"source": "capture", "watch_dots": bool(args.watch_dots),
+           "window_ns": [t0_ns, t_stop]}  # the logs (in "logs") can be read again
     logs = _read_logs(tmp, cams)
     if logs is not None:
         out.update(log_counts(log, *logs, t0_ns, t_stop))

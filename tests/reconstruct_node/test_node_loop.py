@@ -160,8 +160,8 @@ def test_soak_splits_each_frames_latency_from_the_logs():
 
 
 def test_realtime_sets_fifo_for_every_thread_and_not_for_children():
-    """--realtime: every thread of the node (the ZeroMQ I/O thread too) SCHED_FIFO; a process
-    it starts afterwards (the labelling worker) at normal priority.  Run in a child process (the
+    """--realtime: the loop's thread and the ZeroMQ threads started after it SCHED_FIFO; a
+    process it starts afterwards (the labelling worker) at normal priority.  Run in a child process (the
     test process keeps its policy); skipped without the privilege."""
     import os
     import subprocess
@@ -169,9 +169,11 @@ def test_realtime_sets_fifo_for_every_thread_and_not_for_children():
 
     code = """
 import os, sys, threading, zmq
+import numpy, common.transport  # numpy's BLAS threads exist before, as in the node
 from reconstruct_node.__main__ import set_realtime
-ctx = zmq.Context.instance(); s = ctx.socket(zmq.PUB)  # the I/O thread exists now
-set_realtime(3)
+ok = set_realtime(3)
+ctx = zmq.Context.instance(); s = ctx.socket(zmq.PUB); s.bind('tcp://127.0.0.1:*')
+import time; time.sleep(0.2)  # the ZeroMQ threads set their own policy as they start
 pols = {int(t): os.sched_getscheduler(int(t)) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0)
         for t in os.listdir('/proc/self/task')}
 pid = os.fork()
