@@ -200,7 +200,7 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
         for c in cams:
             procs[c.id] = subprocess.Popen(
                 [sys.executable, "-m", "capture_node", "--config", str(studio), "--camera", c.id,
-                 "--latency-log", str(tmp / f"capture-{c.id}-lat.npy")],
+                 "--latency-log", str(tmp / f"capture-{c.id}-lat.npy"), *args.capture_arg],
                 stdout=open(tmp / f"capture-{c.id}.log", "w"), stderr=subprocess.STDOUT,
                 env=_env())
         # the measured window starts when every camera publishes (a capture node may take
@@ -502,7 +502,8 @@ def summary(args, log: _Log, extra: dict) -> dict:
     keys = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late", "incomplete",
             "initial_labelling")
     out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate,
-           "node_nice": args.node_nice, "node_args": list(args.node_arg), **extra,
+           "node_nice": args.node_nice, "node_args": list(args.node_arg),
+           "capture_args": list(getattr(args, "capture_arg", [])), **extra,
            "markers_received": len(log.lat),
            # lost by the node (capture mode: sent frames with no markers, by capture time)
            "frames_not_published": extra.get("frames_not_published",
@@ -538,6 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
                     help="pass ARG to reconstruct-node (repeat; e.g. "
                     "--node-arg=--no-prepare-ahead)")
+    ap.add_argument("--capture-arg", action="append", default=[], metavar="ARG",
+                    help="capture: pass ARG to every capture-node (repeat; e.g. "
+                    "--capture-arg=--realtime=10, as deploy/capture-node@.service runs them)")
     ap.add_argument("--watch-dots", action="store_true",
                     help="capture: also receive and decode every camera's dots/ in the soak "
                     "while it runs (capture -> delivered to a second listener; costs CPU at "
