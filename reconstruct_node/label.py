@@ -744,6 +744,8 @@ class Labeller:
             s_ = MARKERS[L][0]
             A, T, K = MI[s_ + "ANK"], MI[s_ + "TOE"], MI[s_ + "KNE"]
             O = T if L == A else A
+            if pos[O] < 0 and st.n[O, O] >= r.min_samples:
+                continue  # O's own statistics were in the assignment: not the ambiguity
             if pos[O] >= 0:
                 pa, pt = xyz[pos[A]], xyz[pos[T]]
                 good = fwd is not None and (pt - pa) @ fwd > 0 \
