@@ -307,6 +307,7 @@ def warm_up() -> None:
                      np.zeros((2, 2)), np.ones((2, 3)), P, np.full((1, 2), -1, np.int64),
                      np.zeros((1, 3)), 0)
     segments_conflict(i1, i1, i1, i1, np.ones(1, np.int64))
+    predict_claims(np.ones((1, 1)), np.zeros(1, np.int64), np.full(1, -1, np.int64), 0.02, 0.04)
     attach_select(c3, P, np.zeros(1, np.int64), D[0], np.zeros((1, 2)), np.ones((1, 3)),
                   np.zeros((2, 1, 2)), np.ones((2, 1, 3)), m, 0.007, 0.01, 0.0035)
 
@@ -1260,3 +1261,64 @@ def attach_select_ref(centers, Rt, cams, Dl, xyl, xyz, X, D, held, match_error_m
         dm = np.nanmax(point_ray_distance(centers[:, None, :], dd, Xc[None]), axis=0)
     ok[cand[~(dm < attach_m)]] = False
     return ok, np.asarray(best, np.int64)
+
+
+@njit(cache=True, error_model="numpy")
+def predict_claims(d, cams, own_col, predict_m, amb):
+    """Which predicted thread (column of ``d (L, Q)``, the lone rays' distances to the
+    predicted points, ``inf`` for NaN) each lone ray claims, -1 for none: its own thread's
+    column when that is predicted (``own_col``, else -1), otherwise the nearest column when
+    it is within ``predict_m``, the second nearest is not within ``amb`` and no other lone
+    ray of that camera is within ``amb`` of it.  Reference: :func:`predict_claims_ref`."""
+    L, Q = d.shape[0], d.shape[1]
+    out = np.full(L, -1, np.int64)
+    for i in range(L):
+        if own_col[i] >= 0:
+            out[i] = own_col[i]
+            continue
+        if Q == 0:
+            continue
+        d1 = np.inf
+        d2 = np.inf
+        q = 0
+        for p in range(Q):
+            v = d[i, p]
+            if v < d1:
+                d2 = d1
+                d1 = v
+                q = p
+            elif v < d2:
+                d2 = v
+        if not d1 < predict_m:
+            continue
+        if Q > 1 and d2 < amb:
+            continue
+        n = 0
+        for k in range(L):
+            if cams[k] == cams[i] and d[k, q] < amb:
+                n += 1
+        if n > 1:
+            continue
+        out[i] = q
+    return out
+
+
+def predict_claims_ref(d, cams, own_col, predict_m, amb):
+    """numpy reference of :func:`predict_claims` (the grouper's former per-dot loop)."""
+    out = np.full(len(cams), -1, np.int64)
+    for i in range(len(cams)):
+        if own_col[i] >= 0:
+            out[i] = own_col[i]
+            continue
+        row = d[i]
+        if row.size == 0:
+            continue
+        q = int(np.argmin(row))
+        if not row[q] < predict_m:
+            continue
+        if np.partition(row, 1)[1] < amb if row.size > 1 else False:
+            continue
+        if ((cams == cams[i]) & (d[:, q] < amb)).sum() > 1:
+            continue
+        out[i] = q
+    return out

@@ -49,9 +49,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._kernels import (any_pair_within, attach_select, build_candidates, check_geometry,
-                       drop_outliers_nb, ghost_candidates, lone_ray_distances, refine_nview_nb,
-                       residual_support, safe_pairs_nb, segments_conflict, triangulate_nview_nb,
-                       triple_candidates, two_ray_error_matrix, two_ray_error_stats)
+                       drop_outliers_nb, ghost_candidates, lone_ray_distances, predict_claims,
+                       refine_nview_nb, residual_support, safe_pairs_nb, segments_conflict,
+                       triangulate_nview_nb, triple_candidates, two_ray_error_matrix,
+                       two_ray_error_stats)
 from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
 
 
@@ -120,7 +121,7 @@ class SegmentTable:
         self.t0: dict[int, int] = {}
         self.dirs: dict[int, list] = {}
         self.xy: dict[int, list] = {}
-        self._arr: dict[int, np.ndarray] = {}
+        self._arr: dict[int, tuple] = {}  # dir_window: (buffer, first row, rows) by segment
         # camera, first frame and dot count by segment id (ids are small, increasing, never
         # reused), for the kernels: the same values as cam, t0 and len(dirs)
         self.cam_a = np.zeros(64, np.int64)
@@ -167,14 +168,26 @@ class SegmentTable:
     def dir_window(self, s: int, a: int, b: int) -> np.ndarray:
         """Ray directions (b - a + 1, 3) of frames a..b (inclusive, within the segment)."""
         t0 = self.t0[s]
-        arr = self._arr.get(s)
         ds = self.dirs[s]
-        if arr is None or len(arr) != len(ds):  # none yet, or the segment grew since (live)
-            if 2 * (b - a + 1) < len(ds):
-                return np.asarray(ds[a - t0:b - t0 + 1])  # a short window of a long segment
-            arr = np.asarray(ds)
-            self._arr[s] = arr
-        return arr[a - t0:b - t0 + 1]
+        n = len(ds)
+        lo, hi = a - t0, b - t0 + 1
+        # rows o.. of the segment as one array, converted once from where the windows start
+        # and extended as the segment grows (live): (buffer, o, rows filled)
+        got = self._arr.get(s)
+        if got is None or lo < got[1]:
+            o = lo if 2 * (hi - lo) < n else 0
+            buf = np.asarray(ds[o:])
+            if n - o > 2:
+                buf = np.concatenate([buf, np.empty((n - o, 3))])  # room to grow
+            self._arr[s] = (buf, o, n)
+        else:
+            buf, o, m = got
+            if m < n:
+                if n - o > len(buf):
+                    buf = np.concatenate([buf[:m - o], np.empty((n - o, 3))])
+                buf[m - o:n - o] = ds[m:n]
+                self._arr[s] = (buf, o, n)
+        return buf[lo - o:hi - o]
 
     def ended_before(self, t: int) -> list[int]:
         """Segments whose last frame is before ``t``."""
@@ -235,6 +248,7 @@ class Grouper:
         self.f = np.array([0.5 * (c.fx + c.fy) for c in self.cameras])
         self.thread_of: dict[int, int] = {}
         self.members: dict[int, set] = {}
+        self._marr: dict[int, np.ndarray] = {}  # members as arrays for _conflict, while unchanged
         self.point_frames: dict[int, set] = {}  # frames where a thread was a 3-D point
         self.history: dict[int, list] = {}  # thread -> its last (frame, xyz) points
         self.debug = False  # print rejected jumps
@@ -255,6 +269,7 @@ class Grouper:
         old = self.thread_of.get(sid)
         if old is not None:
             self.members[old].discard(sid)
+            self._marr.pop(old, None)
             if not self.members[old]:
                 del self.members[old]
                 self.point_frames.pop(old, None)
@@ -266,11 +281,17 @@ class Grouper:
         if pa and pb and not pa.isdisjoint(pb):
             return True  # both were 3-D points in one frame: different markers
         tab = self.table
-        ma, mb = self.members[ta], self.members[tb]
+        marr = self._marr
+        A = marr.get(ta)
+        if A is None:
+            ma = self.members[ta]
+            A = marr[ta] = np.fromiter(ma, np.int64, len(ma))
+        B = marr.get(tb)
+        if B is None:
+            mb = self.members[tb]
+            B = marr[tb] = np.fromiter(mb, np.int64, len(mb))
         # kernel (reference segments_conflict_ref: the former loop over the two sets)
-        return segments_conflict(np.fromiter(ma, np.int64, len(ma)),
-                                 np.fromiter(mb, np.int64, len(mb)), tab.cam_a, tab.t0_a,
-                                 tab.n_a)
+        return segments_conflict(A, B, tab.cam_a, tab.t0_a, tab.n_a)
 
     def _merge(self, ta: int, tb: int, merged: list) -> int:
         if ta == tb:
@@ -279,6 +300,8 @@ class Grouper:
         for s in self.members[gone]:
             self.thread_of[s] = keep
         self.members[keep] |= self.members.pop(gone)
+        self._marr.pop(keep, None)
+        self._marr.pop(gone, None)
         hg = self.history.pop(gone, None)
         keep_had = keep in self.history
         replaced = bool(hg) and (not keep_had or self.history[keep][-1][0] < hg[-1][0])
@@ -308,6 +331,7 @@ class Grouper:
         tab = self.table
         gone = tab.ended_before(t)
         self._pred = None
+        self._marr.clear()
         tab.forget_before(t, gone)
         for s in gone:
             tid = self.thread_of.pop(s, None)
@@ -762,29 +786,20 @@ class Grouper:
             return False
         tids = [tids[i] for i in keep]
         P = P[keep]
-        cams = np.array([where[s][0] for s in lone], dtype=np.int64)
-        D = np.stack([dirs[where[s][0]][where[s][1]] for s in lone])
-        d = lone_ray_distances(self.centers, cams, D, np.ascontiguousarray(P, dtype=float))
-        # a lone dot already in a predicted thread counts for it at distance 0 in its camera
-        own = {s: self.thread_of[s] for s in lone}
+        rows = [self._row[s] for s in lone]
+        cams = self._row_cam[rows]
+        d = lone_ray_distances(self.centers, cams, self._d_all[rows],
+                               np.ascontiguousarray(P, dtype=float))
+        # a lone dot already in a predicted thread counts for it at distance 0 in its camera;
+        # the others claim the nearest prediction when it is unambiguous (kernel; reference
+        # predict_claims_ref)
         col = {u: q for q, u in enumerate(tids)}
-        amb = 2 * r.predict_m
+        thread_of = self.thread_of
+        own_col = np.array([col.get(thread_of[s], -1) for s in lone], np.int64)
+        claim = predict_claims(d, cams, own_col, r.predict_m, 2 * r.predict_m)
         claims: dict[int, dict[int, int]] = {}
-        for i, s in enumerate(lone):
-            q0 = col.get(own[s])
-            if q0 is not None:
-                claims.setdefault(q0, {}).setdefault(int(cams[i]), []).append(s)
-                continue
-            row = d[i]
-            q = int(np.argmin(row))
-            if not row[q] < r.predict_m:
-                continue
-            if np.partition(row, 1)[1] < amb if row.size > 1 else False:
-                continue
-            # no other lone dot of that camera near the prediction
-            if ((cams == cams[i]) & (d[:, q] < amb)).sum() > 1:
-                continue
-            claims.setdefault(q, {}).setdefault(int(cams[i]), []).append(s)
+        for i in np.flatnonzero(claim >= 0).tolist():
+            claims.setdefault(int(claim[i]), {}).setdefault(int(cams[i]), []).append(lone[i])
         linked = False
         for q, by_cam in claims.items():
             if any(len(v) > 1 for v in by_cam.values()) or len(by_cam) < 2:
@@ -838,11 +853,9 @@ class Grouper:
         loose = []
         # every three cameras' close lone rays (kernel; numpy reference triple_candidates_ref)
         order = [s for c in cams for s in by_cam[c]]
-        cam_o = np.array([where[s][0] for s in order], np.int64)
-        k_o = [where[s][1] for s in order]
-        xy_o = np.stack([self._cur_xy[c][k] for c, k in zip(cam_o.tolist(), k_o)])
-        d_o = np.stack([dirs[c][k] for c, k in zip(cam_o.tolist(), k_o)])
-        idx, dms = triple_candidates(self.Rt, self.centers, cam_o, xy_o, d_o, r.ambiguity_m)
+        rows = [self._row[s] for s in order]
+        idx, dms = triple_candidates(self.Rt, self.centers, self._row_cam[rows],
+                                     self._xy_all[rows], self._d_all[rows], r.ambiguity_m)
         for (i, j, k), dm in zip(idx.tolist(), dms.tolist()):
             tr = (order[i], order[j], order[k])
             loose.append(tr)
@@ -893,8 +906,8 @@ class Grouper:
                 B = [s for s in by_cam[cb] if s not in used]
                 if not A or not B:
                     continue
-                DA = np.stack([dirs[ca][where[s][1]] for s in A])
-                DB = np.stack([dirs[cb][where[s][1]] for s in B])
+                DA = self._d_all[[self._row[s] for s in A]]
+                DB = self._d_all[[self._row[s] for s in B]]
                 e1 = two_ray_error_matrix(self.centers[ca], DA, self.centers[cb], DB)
                 mean = np.full(e1.shape, np.inf)
                 for i, j in zip(*np.nonzero(e1 < r.match_error_m)):

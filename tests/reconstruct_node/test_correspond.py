@@ -26,3 +26,22 @@ def test_segment_table_arrays_follow_the_dicts():
         assert tab.t0_a[s] == tab.t0[s]
         assert tab.n_a[s] == len(tab.dirs[s])
         assert tab.t0_a[s] + tab.n_a[s] - 1 == tab.t1(s)
+
+
+def test_dir_window_is_the_segment_rows_while_it_grows():
+    """dir_window serves windows from a buffer extended as segments grow (live) or converted
+    once from where the windows start (offline): always the rows a..b of the segment."""
+    rng = np.random.default_rng(8)
+    tab = SegmentTable()
+    sids = np.arange(3, dtype=np.int64)
+    for t in range(120):
+        tab.add(t, 0, sids, rng.normal(size=(3, 2)), rng.normal(size=(3, 3)))
+        for s in sids.tolist():
+            t1 = tab.t1(s)
+            for a, b in ((max(0, t - 30), t1), (max(0, t1 - 4), t1), (0, t1),
+                         (int(rng.integers(0, t1 + 1)), t1)):
+                b = max(a, min(b, t1))
+                got = tab.dir_window(s, a, b)
+                want = np.asarray(tab.dirs[s])[a:b + 1]
+                assert got.shape == want.shape
+                np.testing.assert_array_equal(got, want)

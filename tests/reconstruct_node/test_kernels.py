@@ -507,3 +507,24 @@ def test_attach_select_matches_reference():
             counts["ok"] += int(got[0].sum())
             counts["refused"] += int((pre & ~got[0]).sum())
     assert counts["ok"] > 0 and counts["refused"] > 0  # both outcomes of the geometric test
+
+
+def test_predict_claims_matches_reference():
+    from reconstruct_node._kernels import predict_claims, predict_claims_ref
+
+    n_claims = n_own = 0
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        L, Q = int(rng.integers(1, 12)), int(rng.integers(1, 8))
+        d = rng.uniform(0, 0.06, (L, Q))
+        d[rng.random((L, Q)) < 0.1] = np.inf
+        if Q > 1 and L > 1:
+            d[1, :2] = d[0, 0]  # a tie
+        cams = rng.integers(0, 3, L).astype(np.int64)
+        own = np.where(rng.random(L) < 0.2, rng.integers(0, Q, L), -1).astype(np.int64)
+        for pm in (0.02, 0.05):
+            got = predict_claims(d, cams, own, pm, 2 * pm)
+            np.testing.assert_array_equal(got, predict_claims_ref(d, cams, own, pm, 2 * pm))
+            n_claims += int(((got >= 0) & (own < 0)).sum())
+            n_own += int((own >= 0).sum())
+    assert n_claims > 0 and n_own > 0
