@@ -2,21 +2,21 @@
 
 One fused pass over the frame, by strips of STRIP_ROWS rows.  A blurred value
 ``B = ([1 2 1]^T [1 2 1] / 16) * I`` above ``bg + threshold`` needs a raw pixel of its 3x3 block
-above the *raw* threshold ``raw_thr = floor(min(background) + threshold)``.  For uint8 frames of
-a width divisible by 8 (the word path) the column maxima of a strip's rows are taken in one
-vectorised byte-maximum loop (the one read of the frame: the memory floor) and its 8-pixel groups
-holding a hot byte found with a SWAR test on uint64 words; each row of a hot strip is then
-SWAR-tested only in those words.  Other frames take the row path (each row's maximum, then a
-SWAR or per-pixel scan of the hot rows); both give the same runs of hot columns.  A cold strip
-after two cold rows is skipped whole (no per-row work).  Only the columns of hot runs (dilated by
-one pixel) in a row and its two neighbours can hold a dot: their blurred values are computed
-(separably: each column's vertical sum once, slid along the row in registers; unsigned indices,
-so no negative-index wraparound code) into a span buffer, and the span's candidates (above the
-threshold and not below their two row neighbours) are listed without a branch per pixel; with a
-scalar background the threshold test is one exact integer comparison.  The rest of the frame is
-read once and never blurred.  The per-dot helpers index their scratch arrays in 2-D
-instead of taking row views (numba reference-counts every view with atomics: they were most of
-the per-dot time); the scan helpers are inlined.
+above the *raw* threshold ``raw_thr = floor(min(background) + threshold)``.  For uint8 frames of a
+width divisible by 8 (the word path) the column maxima of a strip's rows are taken row after row by
+a vectorised byte maximum (the one read of the frame, in address order: the memory floor) and its
+8-pixel groups holding a hot byte found with a SWAR test on uint64 words; each row of a hot strip is
+then SWAR-tested only in those words.  Other frames take the row path (each row's maximum, then a
+SWAR or per-pixel scan of the hot rows); both give the same runs of hot columns.  A cold strip after
+two cold rows is skipped whole (no per-row work).  Only the columns of hot runs (dilated by one
+pixel) in a row and its two neighbours can hold a dot: their blurred values are computed (separably:
+each column's vertical sum once, slid along the row in registers; unsigned indices, so no
+negative-index wraparound code) into a span buffer, and the span's candidates (above the threshold
+and not below their two row neighbours) are listed without a branch per pixel; with a scalar
+background the threshold test is one exact integer comparison.  The rest of the frame is read once
+and never blurred.  The per-dot helpers index their scratch arrays in 2-D instead of taking row
+views (numba reference-counts every view with atomics: they were most of the per-dot time); the scan
+helpers are inlined.
 
 Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
 deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
@@ -721,33 +721,24 @@ STRIP_ROWS = 8
 def _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw):
     """Indices of the uint64 words (8-pixel groups) holding a hot byte in rows [y0, y1).
 
-    The column maxima of the strip's rows go into ``acc8`` (a vectorised byte maximum: this is
-    the one read of the frame), ``accw`` being its uint64 view; its words are SWAR-tested and
-    the hot ones listed.  Returns their number.
+    The column maxima of the strip's rows go into ``acc8`` (a vectorised byte maximum, row
+    after row: this is the one read of the frame), ``accw`` being its uint64 view; its words
+    are SWAR-tested and the hot ones listed.  Returns their number.
     """
     M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
     M8 = np.uint64(0x8080808080808080)
     W = acc8.shape[0]
-    if y1 - y0 == 8:  # == STRIP_ROWS: one fused pass, 8 loads and 1 store per vector
-        r0 = img[y0]
-        r1 = img[y0 + 1]
-        r2 = img[y0 + 2]
-        r3 = img[y0 + 3]
-        r4 = img[y0 + 4]
-        r5 = img[y0 + 5]
-        r6 = img[y0 + 6]
-        r7 = img[y0 + 7]
+    # row after row (a vectorised byte maximum into acc8, which stays in the L1 cache): the
+    # frame is read in address order, one stream the hardware prefetcher follows; a fused
+    # 8-row loop (8 loads and 1 store per vector, 8 short streams at once) was 2-10 % slower
+    # per frame in an interleaved comparison
+    row = img[y0]
+    for x in range(W):
+        acc8[x] = row[x]
+    for y in range(y0 + 1, y1):
+        row = img[y]
         for x in range(W):
-            acc8[x] = max(max(max(r0[x], r1[x]), max(r2[x], r3[x])),
-                          max(max(r4[x], r5[x]), max(r6[x], r7[x])))
-    else:
-        row = img[y0]
-        for x in range(W):
-            acc8[x] = row[x]
-        for y in range(y0 + 1, y1):
-            row = img[y]
-            for x in range(W):
-                acc8[x] = max(acc8[x], row[x])
+            acc8[x] = max(acc8[x], row[x])
     nw = accw.shape[0]
     anyh = np.uint64(0)
     for iw in range(nw):  # vectorised OR-reduction: most strips of a mocap frame are cold
@@ -1112,38 +1103,39 @@ def _brightest(out, n, k):
 
 
 @njit(cache=True)
-def detect_select(img, words, use_words, bg, mask, use_mask, params, visit, out):
-    """:func:`detect_frame`, then the ``max_dots`` brightest in raster order as (N, 3) float32.
+def detect_select(img, words, bg, mask, params, visit, out, dots):
+    """:func:`detect_frame`, then the ``max_dots`` brightest in raster order into ``dots``
+    ((>= max_dots, 3) float32, owned by the caller: no allocation per call for the result).
 
-    Returns (dots, overflow, rejected, found); ``params[8]`` gets the last flood id used.
+    ``params[11]`` and ``params[12]`` are the flags ``use_words`` and ``use_mask`` (packed with
+    the other parameters: fewer arguments for numba to unbox).  Returns (N, overflow, rejected,
+    found): the dots are ``dots[:N]``; ``params[8]`` gets the last flood id used.
     """
     max_dots = int(params[7])
+    use_words = params[11] != 0.0
+    use_mask = params[12] != 0.0
     n, rej, _ = detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out)
     stored = min(n, out.shape[0])
     # rows are found in raster order; (hand-written sorts here: numba's np.sort / np.argsort
     # were about a third of the cold compilation time)
     _sort_by_key(out, stored)
     keep_n = min(stored, max_dots)
-    sel = np.empty(keep_n, np.int64)
     if stored > max_dots:
         # the brightest max_dots, ties broken by raster order, kept in raster order
         keep = _brightest(out, stored, max_dots)
         q = 0
         for i in range(stored):
             if keep[i]:
-                sel[q] = i
+                dots[q, 0] = out[i, 0]
+                dots[q, 1] = out[i, 1]
+                dots[q, 2] = out[i, 2]
                 q += 1
     else:
         for i in range(keep_n):
-            sel[i] = i
-    rows = out
-    dots = np.empty((keep_n, 3), np.float32)
-    for i in range(keep_n):
-        r = sel[i]
-        dots[i, 0] = rows[r, 0]
-        dots[i, 1] = rows[r, 1]
-        dots[i, 2] = rows[r, 2]
-    return dots, n - keep_n, rej, n
+            dots[i, 0] = out[i, 0]
+            dots[i, 1] = out[i, 1]
+            dots[i, 2] = out[i, 2]
+    return keep_n, n - keep_n, rej, n
 
 
 @njit(cache=True)

@@ -200,7 +200,9 @@ class Detector:
         shape = (self.height, self.width)
         self._visit = np.zeros(shape, np.int32)
         self._out = np.zeros((max(_STORE_FACTOR * self.max_dots, 1024), 4), np.float64)
-        self._params = np.zeros(11, np.float64)
+        # [thr, raw_thr, estimator, max_width, max_elong, read_var, gain, max_dots, vid, min_bg,
+        #  vid_limit, use_words, use_mask] (see _kernels.detect_frame / detect_select)
+        self._params = np.zeros(13, np.float64)
         self._params[2:8] = (ESTIMATORS[estimator], self.max_width_px, self.max_elongation,
                              self.read_var, self.gain, self.max_dots)
         # visit stamps: at most 2 W H per call; the kernel clears them before they could
@@ -214,6 +216,11 @@ class Detector:
         self.last_rejected = 0
         self.last_found = 0
         self._nowords = np.zeros((1, 1), np.uint64)
+        self._params[12] = float(self._use_mask)
+        # the kernel writes the kept dots here (no allocation per call for them; detect
+        # returns a copy or, with copy=False, a view)
+        self._dots = np.zeros((self.max_dots, 3), np.float32)
+        self._auto = self._auto_bg or self._auto_thr
         self._entry = {}
         if not (self._auto_bg or self._auto_thr):
             self._set_levels()
@@ -250,6 +257,7 @@ class Detector:
     def set_mask(self, mask) -> None:
         """Replace the region-of-interest mask (None = whole frame)."""
         self._mask, self._use_mask = _prepare_mask(mask, self.width, self.height)
+        self._params[12] = float(self._use_mask)
         self._entry = {}
 
     def _set_levels(self):
@@ -273,7 +281,7 @@ class Detector:
         from numba import typeof, types
 
         tys = [typeof(a) for a in args]
-        for i in (0, 1):
+        for i in (0, 1):  # the frame and its word view
             t = tys[i]
             tys[i] = types.Array(t.dtype, t.ndim, t.layout, readonly=True, aligned=False)
         sig = tuple(tys)
@@ -291,12 +299,16 @@ class Detector:
         if self._auto_thr:
             self.threshold_level = auto_threshold(sigma)
 
-    def detect(self, frame: np.ndarray) -> np.ndarray:
+    def detect(self, frame: np.ndarray, copy: bool = True) -> np.ndarray:
         """Dots of one frame.
 
         Parameters
         ----------
         frame : (H, W) uint8 or uint16 ndarray
+        copy : bool
+            True (default): the result is a new array.  False: a view of the detector's own
+            (max_dots, 3) buffer, valid until the next call (nothing but that view is
+            allocated per call; the caller copies what it keeps).
 
         Returns
         -------
@@ -311,27 +323,36 @@ class Detector:
             fl = frame.flags
             dt = frame.dtype
         dt = dt.num
-        if self._frames % BACKGROUND_EVERY == 0 and (self._auto_bg or self._auto_thr):
+        if self._auto and self._frames % BACKGROUND_EVERY == 0:
             if not self._bg_ahead:
                 self._update_background(frame)
                 self._set_levels()
             self._bg_ahead = False
         self._frames += 1
         p = self._params
-        if dt == _U8.num and self._word_path:
-            args = (frame, frame.view(_U64), True, self._bg, self._mask, self._use_mask, p,
-                    self._visit, self._out)
-        else:
-            args = (frame, self._nowords, False, self._bg, self._mask, self._use_mask, p,
-                    self._visit, self._out)
         fn = self._entry.get(dt)
         if fn is None:
-            fn = self._entry_point(dt, args)
-        dots, over, rej, n = fn(*args)
+            fn = self._entry_point(dt, self._args(frame, dt))
+        if dt == 2 and self._word_path:  # uint8 (_U8.num): the word path
+            p[11] = 1.0
+            k, over, rej, n = fn(frame, frame.view(_U64), self._bg, self._mask, p, self._visit,
+                                 self._out, self._dots)
+        else:
+            p[11] = 0.0
+            k, over, rej, n = fn(frame, self._nowords, self._bg, self._mask, p, self._visit,
+                                 self._out, self._dots)
         self.overflow = over
         self.last_rejected = rej
         self.last_found = n
-        return dots
+        if copy:
+            return self._dots[:k].copy()
+        return self._dots[:k]
+
+    def _args(self, frame, dt):
+        """The kernel's arguments for a frame of dtype number ``dt`` (for its typing)."""
+        words = frame.view(_U64) if dt == _U8.num and self._word_path else self._nowords
+        return (frame, words, self._bg, self._mask, self._params, self._visit, self._out,
+                self._dots)
 
     __call__ = detect
 

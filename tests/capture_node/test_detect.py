@@ -279,3 +279,25 @@ def test_visit_stamps_cleared_before_they_overflow():
         np.testing.assert_allclose(got, ref, atol=1e-5)
         cleared += d._params[8] < before
     assert cleared >= 1
+
+
+def test_detect_copy_false_returns_a_view_of_the_detectors_buffer():
+    """``detect(frame, copy=False)`` gives the same dots as a copy, as a view of the detector's
+    own buffer (nothing allocated per call for the result), overwritten by the next call."""
+    rng = np.random.default_rng(8)
+    H, W = 60, 80
+    a = _random_frame(rng, (H, W), 6, np.uint8, plateaus=False)
+    b = _random_frame(rng, (H, W), 3, np.uint8, plateaus=False)
+    d = Detector(W, H, threshold=20.0, background=8.0)
+    ref_a = d.detect(a)
+    ref_b = d.detect(b)
+    assert len(ref_a) != len(ref_b)
+    va = d.detect(a, copy=False)
+    np.testing.assert_array_equal(va, ref_a)
+    assert va.base is d._dots and va.dtype == np.float32
+    vb = d.detect(b, copy=False)
+    np.testing.assert_array_equal(vb, ref_b)
+    assert np.shares_memory(va, vb)  # the view is valid until the next call only
+    c = d.detect(a)  # the default is a copy of its own
+    assert not np.shares_memory(c, d._dots)
+    np.testing.assert_array_equal(c, ref_a)
