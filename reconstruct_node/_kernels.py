@@ -307,6 +307,7 @@ def warm_up() -> None:
                      np.zeros((2, 2)), np.ones((2, 3)), P, np.full((1, 2), -1, np.int64),
                      np.zeros((1, 3)), 0)
     segments_conflict(i1, i1, i1, i1, np.ones(1, np.int64))
+    table_count(i1, 0, 0, np.zeros(2, np.int64), np.zeros(2, np.int64), np.zeros(2, np.int64))
     predict_claims(np.ones((1, 1)), np.zeros(1, np.int64), np.full(1, -1, np.int64), 0.02, 0.04)
     attach_select(c3, P, np.zeros(1, np.int64), D[0], np.zeros((1, 2)), np.ones((1, 3)),
                   np.zeros((2, 1, 2)), np.ones((2, 1, 3)), m, 0.007, 0.01, 0.0035)
@@ -1322,3 +1323,35 @@ def predict_claims_ref(d, cams, own_col, predict_m, amb):
             continue
         out[i] = q
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def table_count(ids, t, cam, cam_a, t0_a, n_a):
+    """One camera's dots of frame ``t`` counted into the segment table's id-indexed arrays:
+    a segment seen for the first time gets camera ``cam`` and first frame ``t``, every one
+    one more dot.  Returns False, changing nothing, when an id is beyond the arrays (the
+    caller grows them and calls again).  Reference: :func:`table_count_ref`."""
+    N = n_a.shape[0]
+    for i in range(ids.shape[0]):
+        if ids[i] < 0 or ids[i] >= N:
+            return False
+    for i in range(ids.shape[0]):
+        s = ids[i]
+        if n_a[s] == 0:
+            t0_a[s] = t
+            cam_a[s] = cam
+        n_a[s] += 1
+    return True
+
+
+def table_count_ref(ids, t, cam, cam_a, t0_a, n_a):
+    """numpy reference of :func:`table_count` (ids unique)."""
+    ids = np.asarray(ids, np.int64)
+    if len(ids) and (ids.min() < 0 or ids.max() >= len(n_a)):
+        return False
+    n = n_a[ids]
+    new = ids[n == 0]
+    t0_a[new] = t
+    cam_a[new] = cam
+    n_a[ids] = n + 1
+    return True

@@ -51,7 +51,7 @@ import numpy as np
 from ._kernels import (any_pair_within, attach_select, build_candidates, check_geometry,
                        drop_outliers_nb, ghost_candidates, lone_ray_distances, predict_claims,
                        refine_nview_nb, residual_support, safe_pairs_nb, segments_conflict,
-                       triangulate_nview_nb, triple_candidates, two_ray_error_matrix,
+                       table_count, triangulate_nview_nb, triple_candidates, two_ray_error_matrix,
                        two_ray_error_stats)
 from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
 
@@ -134,19 +134,13 @@ class SegmentTable:
 
     def add(self, t: int, cam: int, sids: np.ndarray, xy: np.ndarray, dirs: np.ndarray) -> None:
         D, XY = self.dirs, self.xy
-        if len(sids):
-            ids = np.asarray(sids, np.int64)
-            top = int(ids.max())
-            if top >= len(self.n_a):
-                cap = max(2 * len(self.n_a), top + 1)
-                for k in ("cam_a", "t0_a", "n_a"):
-                    a = getattr(self, k)
-                    setattr(self, k, np.concatenate([a, np.zeros(cap - len(a), np.int64)]))
-            n = self.n_a[ids]
-            new = ids[n == 0]
-            self.t0_a[new] = t
-            self.cam_a[new] = cam
-            self.n_a[ids] = n + 1
+        ids = np.asarray(sids, np.int64)
+        if not table_count(ids, int(t), int(cam), self.cam_a, self.t0_a, self.n_a):  # kernel
+            cap = max(2 * len(self.n_a), int(ids.max()) + 1)
+            for k in ("cam_a", "t0_a", "n_a"):
+                a = getattr(self, k)
+                setattr(self, k, np.concatenate([a, np.zeros(cap - len(a), np.int64)]))
+            table_count(ids, int(t), int(cam), self.cam_a, self.t0_a, self.n_a)
         for s, d, x in zip(sids.tolist(), dirs, xy):
             ds = D.get(s)
             if ds is None:

@@ -528,3 +528,21 @@ def test_predict_claims_matches_reference():
             n_claims += int(((got >= 0) & (own < 0)).sum())
             n_own += int((own >= 0).sum())
     assert n_claims > 0 and n_own > 0
+
+
+def test_table_count_matches_reference():
+    from reconstruct_node._kernels import table_count, table_count_ref
+
+    rng = np.random.default_rng(2)
+    arrs = {k: [np.zeros(50, np.int64) for _ in range(3)] for k in ("nb", "ref")}
+    for t in range(60):
+        ids = rng.choice(60, int(rng.integers(0, 8)), replace=False).astype(np.int64)
+        cam = int(rng.integers(0, 4))
+        a = table_count(ids, t, cam, *arrs["nb"])
+        b = table_count_ref(ids, t, cam, *arrs["ref"])
+        assert a == b
+        for u, v in zip(arrs["nb"], arrs["ref"]):
+            np.testing.assert_array_equal(u, v)
+    assert not table_count(np.array([50], np.int64), 0, 0, *arrs["nb"])  # beyond: unchanged
+    for u, v in zip(arrs["nb"], arrs["ref"]):
+        np.testing.assert_array_equal(u, v)
