@@ -286,6 +286,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="write every message's read time and every frame's times here at exit "
                     "(.npz, see ReconstructNode.save_log; the soak reads it)")
     args = ap.parse_args(argv)
+    if args.realtime and not 1 <= args.realtime <= 99:
+        ap.error(f"--realtime {args.realtime}: expected a priority 1-99 (0: off)")
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s reconstruct-node %(levelname)s %(message)s")
     from common.calibration import load_calibration

@@ -159,33 +159,88 @@ def test_soak_splits_each_frames_latency_from_the_logs():
     assert s["latency"]["p50"] == pytest.approx(3.7)
 
 
-def test_realtime_sets_fifo_for_every_thread_and_not_for_children():
-    """--realtime: the loop's thread and the ZeroMQ threads started after it SCHED_FIFO; a
-    process it starts afterwards (the labelling worker) at normal priority.  Run in a child process (the
-    test process keeps its policy); skipped without the privilege."""
-    import os
-    import subprocess
-    import sys
-
-    code = """
-import os, sys, threading, zmq
+_RT_CHILD = """
+import logging, os, sys, time, zmq
+logging.basicConfig(level=logging.INFO, stream=sys.stdout)
 import numpy, common.transport  # numpy's BLAS threads exist before, as in the node
 from reconstruct_node.__main__ import set_realtime
-ok = set_realtime(3)
+ok = set_realtime(int(sys.argv[1]))
 ctx = zmq.Context.instance(); s = ctx.socket(zmq.PUB); s.bind('tcp://127.0.0.1:*')
-import time; time.sleep(0.2)  # the ZeroMQ threads set their own policy as they start
-pols = {int(t): os.sched_getscheduler(int(t)) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0)
-        for t in os.listdir('/proc/self/task')}
+time.sleep(0.2)  # the ZeroMQ threads set their own policy as they start
+flag = getattr(os, 'SCHED_RESET_ON_FORK', 0)
+pols = [os.sched_getscheduler(int(t)) & ~flag for t in os.listdir('/proc/self/task')]
 pid = os.fork()
 if pid == 0:
     os._exit(0 if os.sched_getscheduler(0) == os.SCHED_OTHER else 3)
 _, st = os.waitpid(pid, 0)
-print(len(pols), all(p == os.SCHED_FIFO for p in pols.values()), os.waitstatus_to_exitcode(st))
+print('RESULT', int(ok), len(pols), sum(p == os.SCHED_FIFO for p in pols),
+      os.waitstatus_to_exitcode(st))
 s.close(0); ctx.term()
 """
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    if "Operation not permitted" in r.stderr:
-        pytest.skip("no privilege for SCHED_FIFO")
-    n, fifo, child = r.stdout.split()
-    assert int(n) >= 2 and fifo == "True" and child == "0"
+
+
+def _rt_child(prio: int, rtprio: int | None = None):
+    """set_realtime(prio) in a child, then a socket, a thread census and a fork: (stdout,
+    [ok, threads, FIFO threads, fork child's exit code]).  ``rtprio``: RLIMIT_RTPRIO of a child
+    without CAP_SYS_NICE (dropped from root's bounding set); None: this process's privilege."""
+    import ctypes
+    import os
+    import resource
+    import subprocess
+    import sys
+
+    def pre():
+        resource.setrlimit(resource.RLIMIT_RTPRIO, (rtprio, rtprio))
+        if os.geteuid() == 0:  # root: no CAP_SYS_NICE after the exec
+            ctypes.CDLL(None, use_errno=True).prctl(24, 23, 0, 0, 0)  # PR_CAPBSET_DROP
+
+    r = subprocess.run([sys.executable, "-c", _RT_CHILD, str(prio)], capture_output=True,
+                       text=True, timeout=60, preexec_fn=None if rtprio is None else pre)
+    assert r.returncode == 0, r.stderr  # libzmq aborts (-6) on a scheduling error
+    res = [ln.split()[1:] for ln in r.stdout.splitlines() if ln.startswith("RESULT")]
+    assert res, r.stdout
+    return r.stdout, [int(v) for v in res[0]]
+
+
+def test_realtime_sets_fifo_for_every_thread_and_not_for_children():
+    """--realtime: the threads there (loop, numpy's) and the ZeroMQ threads started after it
+    SCHED_FIFO; a process it starts afterwards (the labelling worker) at normal priority.
+    Run in a child process (the test process keeps its policy)."""
+    out, (ok, n, fifo, child) = _rt_child(3)
+    if not ok:
+        pytest.skip("no privilege for SCHED_FIFO here")
+    assert n >= 3 and fifo == n and child == 0
+
+
+def test_realtime_with_rlimit_rtprio_unprivileged():
+    """With RLIMIT_RTPRIO >= the priority (the service's LimitRTPRIO=20) and no CAP_SYS_NICE:
+    FIFO for every thread, ZeroMQ's included, no warning."""
+    import subprocess
+
+    try:
+        out, (ok, n, fifo, child) = _rt_child(20, rtprio=20)
+    except subprocess.SubprocessError as e:  # e.g. a container without CAP_SYS_RESOURCE
+        pytest.skip(f"cannot raise RLIMIT_RTPRIO to 20 here: {e}")
+    assert ok and n >= 3 and fifo == n and child == 0 and "WARNING" not in out
+
+
+def test_realtime_without_privilege_warns_and_runs_normal():
+    """No CAP_SYS_NICE, RLIMIT_RTPRIO 0: a warning, every thread normal, and ZeroMQ not asked
+    for FIFO (its threads would abort the node); the node goes on."""
+    import subprocess
+
+    try:
+        out, (ok, n, fifo, child) = _rt_child(20, rtprio=0)
+    except subprocess.SubprocessError as e:
+        pytest.skip(f"cannot set up the unprivileged child: {e}")
+    if ok:
+        pytest.skip("the child kept CAP_SYS_NICE")
+    assert fifo == 0 and child == 0
+    assert "--realtime 20:" in out and "the node runs at normal priority" in out
+
+
+def test_node_bad_realtime_priority_exits_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--config", "x.toml", "--realtime", "200"])
+    assert e.value.code == 2 and "--realtime 200: expected a priority 1-99" in \
+        capsys.readouterr().err
