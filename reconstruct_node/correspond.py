@@ -121,7 +121,7 @@ class SegmentTable:
         self.t0: dict[int, int] = {}
         self.dirs: dict[int, list] = {}
         self.xy: dict[int, list] = {}
-        self._arr: dict[int, tuple] = {}  # dir_window: (buffer, first row, rows) by segment
+        self._arr: dict[int, np.ndarray] = {}
         # camera, first frame and dot count by segment id (ids are small, increasing, never
         # reused), for the kernels: the same values as cam, t0 and len(dirs)
         self.cam_a = np.zeros(64, np.int64)
@@ -162,26 +162,16 @@ class SegmentTable:
     def dir_window(self, s: int, a: int, b: int) -> np.ndarray:
         """Ray directions (b - a + 1, 3) of frames a..b (inclusive, within the segment)."""
         t0 = self.t0[s]
+        arr = self._arr.get(s)
         ds = self.dirs[s]
-        n = len(ds)
-        lo, hi = a - t0, b - t0 + 1
-        # rows o.. of the segment as one array, converted once from where the windows start
-        # and extended as the segment grows (live): (buffer, o, rows filled)
-        got = self._arr.get(s)
-        if got is None or lo < got[1]:
-            o = lo if 2 * (hi - lo) < n else 0
-            buf = np.asarray(ds[o:])
-            if n - o > 2:
-                buf = np.concatenate([buf, np.empty((n - o, 3))])  # room to grow
-            self._arr[s] = (buf, o, n)
-        else:
-            buf, o, m = got
-            if m < n:
-                if n - o > len(buf):
-                    buf = np.concatenate([buf[:m - o], np.empty((n - o, 3))])
-                buf[m - o:n - o] = ds[m:n]
-                self._arr[s] = (buf, o, n)
-        return buf[lo - o:hi - o]
+        if b == a:
+            return ds[a - t0][None]  # one frame: a view of its row
+        if arr is None or len(arr) != len(ds):  # none yet, or the segment grew since (live)
+            if 2 * (b - a + 1) < len(ds):
+                return np.asarray(ds[a - t0:b - t0 + 1])  # a short window of a long segment
+            arr = np.asarray(ds)
+            self._arr[s] = arr
+        return arr[a - t0:b - t0 + 1]
 
     def ended_before(self, t: int) -> list[int]:
         """Segments whose last frame is before ``t``."""
@@ -346,8 +336,10 @@ class Grouper:
         """(max, mean, overlap frames) of the two-ray error of segments sa, sb around frame t."""
         tab = self.table
         w = self.rules.window if w is None else w
-        a = max(tab.t0[sa], tab.t0[sb], t - w)
-        b = min(tab.t1(sa), tab.t1(sb), t + w)
+        T0, DS = tab.t0, tab.dirs
+        t0a, t0b = T0[sa], T0[sb]
+        a = max(t0a, t0b, t - w)
+        b = min(t0a + len(DS[sa]) - 1, t0b + len(DS[sb]) - 1, t + w)
         if b < a:
             return np.inf, np.inf, 0
         ca, cb = tab.cam[sa], tab.cam[sb]

@@ -29,8 +29,8 @@ def test_segment_table_arrays_follow_the_dicts():
 
 
 def test_dir_window_is_the_segment_rows_while_it_grows():
-    """dir_window serves windows from a buffer extended as segments grow (live) or converted
-    once from where the windows start (offline): always the rows a..b of the segment."""
+    """dir_window (one-frame windows as views, cached arrays, short windows of long segments
+    converted alone): always the rows a..b of the segment, C-contiguous for the kernels."""
     rng = np.random.default_rng(8)
     tab = SegmentTable()
     sids = np.arange(3, dtype=np.int64)
@@ -43,5 +43,5 @@ def test_dir_window_is_the_segment_rows_while_it_grows():
                 b = max(a, min(b, t1))
                 got = tab.dir_window(s, a, b)
                 want = np.asarray(tab.dirs[s])[a:b + 1]
-                assert got.shape == want.shape
+                assert got.shape == want.shape and got.flags["C_CONTIGUOUS"]
                 np.testing.assert_array_equal(got, want)
