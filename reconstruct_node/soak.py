@@ -9,7 +9,9 @@ builtin:walk`` seed 7, the default 160° arc rig, 640×480 at 60 Hz, one shared
 ``reconstruct-node`` (its own process, true rig calibration, timestamp sync)
 reconstructs them.  The latency is the node's ``latency_ns`` = publish time −
 newest contributing capture ``t_ns`` (the frame's exposure time), so it includes
-the capture nodes' own detect-and-publish delay.
+the capture nodes' own detect-and-publish delay.  The processes run as the deploy units
+run them (``--realtime``, the default: capture nodes SCHED_FIFO 10, reconstruct-node 20, each
+set after its start-up; ``--no-realtime``: all at normal priority).
 
 ``--source replay``: the dots of the same walk simulated once (0.1 px noise,
 occlusion) and published by this process for all cameras at once, looping the
@@ -121,6 +123,23 @@ class _Log:
             self.status[s["src"]] = s
 
 
+#: SCHED_FIFO priorities of the deploy units (deploy/capture-node@.service,
+#: deploy/reconstruct-node.service): the node above the capture nodes
+CAPTURE_RT, NODE_RT = 10, 20
+
+
+def node_args(args) -> list:
+    """reconstruct-node's arguments: the deployed --realtime unless --no-realtime, then
+    --node-arg (a later option wins)."""
+    return (["--realtime", str(NODE_RT)] if args.realtime else []) + list(args.node_arg)
+
+
+def capture_args(args) -> list:
+    """Every capture-node's arguments: the deployed --realtime unless --no-realtime, then
+    --capture-arg."""
+    return (["--realtime", str(CAPTURE_RT)] if args.realtime else []) + list(args.capture_arg)
+
+
 def _studio(tmp: Path, cams, ports, node_port, rate, source_specs) -> Path:
     from common.calibration import Calibration, save_calibration
     from common.demo import studio_toml
@@ -190,7 +209,7 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
         # its time limit covers the longest wait for the cameras below, and the run
         wait_s = max(300.0, 3 * args.startup)
         procs["reconstruct"] = _start_node(studio0, args.seconds + wait_s + 360, tmp,
-                                           args.node_nice, args.node_arg, tmp / "node-lat.npz")
+                                           args.node_nice, node_args(args), tmp / "node-lat.npz")
         log = _Log(time.time_ns())
         log_holder.append(log)
         _wait_status(sub, log, "reconstruct", procs["reconstruct"], 300)
@@ -200,7 +219,7 @@ def run_capture(args, tmp: Path, log_holder: list) -> dict:
         for c in cams:
             procs[c.id] = subprocess.Popen(
                 [sys.executable, "-m", "capture_node", "--config", str(studio), "--camera", c.id,
-                 "--latency-log", str(tmp / f"capture-{c.id}-lat.npy"), *args.capture_arg],
+                 "--latency-log", str(tmp / f"capture-{c.id}-lat.npy"), *capture_args(args)],
                 stdout=open(tmp / f"capture-{c.id}.log", "w"), stderr=subprocess.STDOUT,
                 env=_env())
         # the measured window starts when every camera publishes (a capture node may take
@@ -398,7 +417,7 @@ def run_replay(args, tmp: Path, log_holder: list) -> dict:
     studio = _studio(tmp, cams, ports, node_port, args.rate, ["sim:x"] * len(cams))
     pubs = [Publisher(f"tcp://127.0.0.1:{p}") for p in ports]
     sub = Subscriber([f"tcp://127.0.0.1:{node_port}"], ["markers/", "status/"])
-    proc = _start_node(studio, args.seconds + 60, tmp, args.node_nice, args.node_arg)
+    proc = _start_node(studio, args.seconds + 60, tmp, args.node_nice, node_args(args))
     sent = 0
     try:
         log = _Log(time.time_ns())
@@ -502,8 +521,8 @@ def summary(args, log: _Log, extra: dict) -> dict:
     keys = ("dropped", "rejected", "errors", "frames", "skipped", "lost", "late", "incomplete",
             "initial_labelling")
     out = {"seconds": args.seconds, "cameras": args.cameras, "rate_hz": args.rate,
-           "node_nice": args.node_nice, "node_args": list(args.node_arg),
-           "capture_args": list(getattr(args, "capture_arg", [])), **extra,
+           "node_nice": args.node_nice, "realtime": bool(args.realtime),
+           "node_args": node_args(args), "capture_args": capture_args(args), **extra,
            "markers_received": len(log.lat),
            # lost by the node (capture mode: sent frames with no markers, by capture time)
            "frames_not_published": extra.get("frames_not_published",
@@ -539,6 +558,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
                     help="pass ARG to reconstruct-node (repeat; e.g. "
                     "--node-arg=--no-prepare-ahead)")
+    ap.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
+                    help=f"run the processes as the deploy units do: capture nodes "
+                    f"--realtime {CAPTURE_RT}, reconstruct-node --realtime {NODE_RT} "
+                    "(SCHED_FIFO, each set after its start-up); --no-realtime: all at "
+                    "normal priority (the soaks before 2026-12-17 14:40)")
     ap.add_argument("--capture-arg", action="append", default=[], metavar="ARG",
                     help="capture: pass ARG to every capture-node (repeat; e.g. "
                     "--capture-arg=--realtime=10, as deploy/capture-node@.service runs them)")

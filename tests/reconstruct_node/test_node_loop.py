@@ -95,6 +95,30 @@ def test_node_cli_and_soak_options(capsys):
     assert build_parser().parse_args(["--watch-dots"]).watch_dots is True
 
 
+
+def test_soak_runs_the_processes_as_deployed_unless_told_not_to():
+    """The soak's default: capture nodes --realtime 10 and the node --realtime 20, as the
+    deploy units (checked against the unit files); --no-realtime: none; extra arguments come
+    after (a later option wins)."""
+    from pathlib import Path
+
+    from reconstruct_node.soak import build_parser, capture_args, node_args
+
+    a = build_parser().parse_args([])
+    assert capture_args(a) == ["--realtime", "10"] and node_args(a) == ["--realtime", "20"]
+    deploy = Path(__file__).resolve().parents[2] / "deploy"
+    for unit, args in (("capture-node@.service", capture_args(a)),
+                       ("reconstruct-node.service", node_args(a))):
+        text = (deploy / unit).read_text()
+        exec_line = next(ln for ln in text.splitlines() if ln.startswith("ExecStart="))
+        assert " ".join(args) in exec_line, unit
+        assert f"LimitRTPRIO={args[1]}" in text, unit
+    b = build_parser().parse_args(["--no-realtime", "--node-arg=--no-prepare-ahead"])
+    assert capture_args(b) == [] and node_args(b) == ["--no-prepare-ahead"]
+    c = build_parser().parse_args(["--node-arg=--realtime=30"])
+    assert node_args(c) == ["--realtime", "20", "--realtime=30"]
+
+
 def _soak_logs():
     """Two cameras, 5 frames at 60 Hz; the window holds the sends of frames 1-3."""
     from reconstruct_node.soak import _Log
