@@ -308,6 +308,7 @@ def warm_up() -> None:
                      np.zeros((1, 3)), 0)
     segments_conflict(i1, i1, i1, i1, np.ones(1, np.int64))
     table_count(i1, 0, 0, np.zeros(2, np.int64), np.zeros(2, np.int64), np.zeros(2, np.int64))
+    rays_point(P, c3, np.arange(2), np.zeros((2, 2)), np.ones((2, 3)))
     predict_claims(np.ones((1, 1)), np.zeros(1, np.int64), np.full(1, -1, np.int64), 0.02, 0.04)
     attach_select(c3, P, np.zeros(1, np.int64), D[0], np.zeros((1, 2)), np.ones((1, 3)),
                   np.zeros((2, 1, 2)), np.ones((2, 1, 3)), m, 0.007, 0.01, 0.0035)
@@ -1355,3 +1356,42 @@ def table_count_ref(ids, t, cam, cam_a, t0_a, n_a):
     cam_a[new] = cam
     n_a[ids] = n + 1
     return True
+
+
+@njit(cache=True, error_model="numpy")
+def rays_point(Rt, centers, cams, xy, D):
+    """The B.28 point of dots ``xy (K, 2)`` / rays ``D (K, 3)`` of distinct cameras ``cams``
+    (as :func:`triangulate_nview_nb` of one point) and the largest ray distance to it (NaN
+    ones ignored, as ``nanmax``; NaN when all are).  Reference: :func:`rays_point_ref`."""
+    C = Rt.shape[0]
+    xy1 = np.full((C, 1, 2), np.nan)
+    m1 = np.zeros((C, 1), np.bool_)
+    for i in range(cams.shape[0]):
+        xy1[cams[i], 0, 0] = xy[i, 0]
+        xy1[cams[i], 0, 1] = xy[i, 1]
+    for c in range(C):
+        m1[c, 0] = np.isfinite(xy1[c, 0, 0]) and np.isfinite(xy1[c, 0, 1])
+    X = _tri_point(Rt, xy1, m1, 0, np.zeros((4, 4)), np.zeros(3))
+    dmax = np.nan
+    for i in range(cams.shape[0]):
+        e = _ray_dist(centers, cams[i], D[i, 0], D[i, 1], D[i, 2], X)
+        if e == e and not (e <= dmax):
+            dmax = e
+    return X, dmax
+
+
+def rays_point_ref(Rt, centers, cams, xy, D):
+    """numpy reference of :func:`rays_point` (the grouper's former inline code)."""
+    import warnings
+
+    from .triangulate import point_ray_distance
+
+    C = Rt.shape[0]
+    xy1 = np.full((C, 1, 2), np.nan)
+    dd = np.full((C, 3), np.nan)
+    xy1[cams, 0] = xy
+    dd[cams] = D
+    X = triangulate_nview_nb(Rt, xy1, np.isfinite(xy1).all(axis=2))[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return X, float(np.nanmax(point_ray_distance(centers, dd, X)))

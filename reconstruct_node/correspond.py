@@ -50,9 +50,9 @@ import numpy as np
 
 from ._kernels import (any_pair_within, attach_select, build_candidates, check_geometry,
                        drop_outliers_nb, ghost_candidates, lone_ray_distances, predict_claims,
-                       refine_nview_nb, residual_support, safe_pairs_nb, segments_conflict,
-                       table_count, triangulate_nview_nb, triple_candidates, two_ray_error_matrix,
-                       two_ray_error_stats)
+                       rays_point, refine_nview_nb, residual_support, safe_pairs_nb,
+                       segments_conflict, table_count, triangulate_nview_nb, triple_candidates,
+                       two_ray_error_matrix, two_ray_error_stats)
 from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
 
 
@@ -791,17 +791,14 @@ class Grouper:
             if any(len(v) > 1 for v in by_cam.values()) or len(by_cam) < 2:
                 continue
             segs = [v[0] for v in by_cam.values()]
-            # the rays must meet near the prediction, and agree over their overlap
-            xy = np.full((self.C, 1, 2), np.nan)
-            dd = np.full((self.C, 1, 3), np.nan)
-            for c, (s,) in by_cam.items():
-                xy[c, 0] = self._xy_of(s, where)
-                dd[c, 0] = dirs[c][where[s][1]]
-            X = _tri(self.Rt, xy)[0]
+            # the rays must meet near the prediction, and agree over their overlap (kernel:
+            # their B.28 point and largest ray distance, reference rays_point_ref)
+            rows = [self._row[s] for s in segs]
+            X, dmax = rays_point(self.Rt, self.centers, self._row_cam[rows], self._xy_all[rows],
+                                 self._d_all[rows])
             if not np.linalg.norm(X - P[q]) < r.predict_m:
                 continue
-            rd = point_ray_distance(self.centers, dd[:, 0], X)
-            if not np.nanmax(rd) < r.match_error_m:
+            if not dmax < r.match_error_m:
                 continue
             if any(not self.pair_error(a, b, t)[0] < r.match_error_m
                    for i, a in enumerate(segs) for b in segs[i + 1:]):

@@ -546,3 +546,26 @@ def test_table_count_matches_reference():
     assert not table_count(np.array([50], np.int64), 0, 0, *arrs["nb"])  # beyond: unchanged
     for u, v in zip(arrs["nb"], arrs["ref"]):
         np.testing.assert_array_equal(u, v)
+
+
+def test_rays_point_matches_reference():
+    from reconstruct_node._kernels import rays_point, rays_point_ref
+
+    cams = _cams(dist=(0, 0, 0, 0, 0))
+    Rt = np.stack([np.hstack([c.R, c.tvec[:, None]]) for c in cams])
+    centers = np.stack([c.center_m for c in cams])
+    rng = np.random.default_rng(4)
+    for k in range(40):
+        K = int(rng.integers(1, 5))
+        cs = rng.choice(4, K, replace=False).astype(np.int64)
+        X = rng.uniform([-1, -1, 0.1], [1, 1, 1.9], 3)
+        q = np.einsum("kij,j->ki", Rt[cs, :, :3], X) + Rt[cs, :, 3]
+        xy = q[:, :2] / q[:, 2:] + rng.normal(0, 1e-3, (K, 2))
+        D = X - centers[cs] + rng.normal(0, 0.003, (K, 3))
+        D /= np.linalg.norm(D, axis=1, keepdims=True)
+        if k % 7 == 3:
+            xy[0] = np.nan  # a dot without coordinates: its ray still counts
+        got = rays_point(Rt, centers, cs, xy, D)
+        ref = rays_point_ref(Rt, centers, cs, xy, D)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_array_equal(got[1], ref[1])
