@@ -236,6 +236,7 @@ class Grouper:
         self.point_frames: dict[int, set] = {}  # frames where a thread was a 3-D point
         self.history: dict[int, list] = {}  # thread -> its last (frame, xyz) points
         self.debug = False  # print rejected jumps
+        self.verify = False  # check the candidate build's invariant (tests)
         self._next_tid = 0
         self._failed: dict[tuple, int] = {}  # pair -> frame of a definite failure
         self._pred = None  # (frame, tids, positions) of predicted(), while history is unchanged
@@ -284,8 +285,9 @@ class Grouper:
         for s in self.members[gone]:
             self.thread_of[s] = keep
         self.members[keep] |= self.members.pop(gone)
-        self._marr.pop(keep, None)
-        self._marr.pop(gone, None)
+        ak, ag = self._marr.pop(keep, None), self._marr.pop(gone, None)
+        if ak is not None and ag is not None:  # the union of two threads' (disjoint) members
+            self._marr[keep] = np.concatenate([ak, ag])
         hg = self.history.pop(gone, None)
         keep_had = keep in self.history
         replaced = bool(hg) and (not keep_had or self.history[keep][-1][0] < hg[-1][0])
@@ -477,10 +479,14 @@ class Grouper:
                 cap = 2 * (nc + P)
                 ckeys = np.concatenate([ckeys, np.full((cap - len(ckeys), self.C), -1, np.int64)])
                 cX = np.concatenate([cX, np.empty((cap - len(cX), 3))])
+            row_tid = np.array([thread_of[s] for s in row_sid], np.int64)
+            if self.verify:  # tests: a candidate's dots by thread_of are those of g
+                for tid in tids:
+                    by_g = sorted(self._row[s] for s in g[tid].values())
+                    assert np.flatnonzero(row_tid == tid).tolist() == by_g, (t, tid)
             X, D, mask, held, recent, X0, nc = build_candidates(
-                self.C, np.array(tids, np.int64),
-                np.array([thread_of[s] for s in row_sid], np.int64), row_cam, started_row,
-                pred_tids, xy_all, d_all, self.Rt, ckeys, cX, nc)
+                self.C, np.array(tids, np.int64), row_tid, row_cam, started_row, pred_tids,
+                xy_all, d_all, self.Rt, ckeys, cX, nc)
             cache[:] = [ckeys, cX, nc]
             self._held = held
             return X, D, mask, recent.tolist(), X0

@@ -45,3 +45,31 @@ def test_dir_window_is_the_segment_rows_while_it_grows():
                 want = np.asarray(tab.dirs[s])[a:b + 1]
                 assert got.shape == want.shape and got.flags["C_CONTIGUOUS"]
                 np.testing.assert_array_equal(got, want)
+
+
+def test_grouper_candidate_build_invariant_on_a_walk_with_dropouts():
+    """build_candidates takes a candidate's dots from thread_of: on a walk with occlusion,
+    dropped dots and stray dots, at every check they are exactly the grouper's groups."""
+    from common.sim.actors import make_actor
+    from common.sim.rig import default_rig
+    from reconstruct_node.live import LiveReconstructor
+    from reconstruct_node.simdots import project_dots
+
+    cams = default_rig(4).cameras
+    xyz = make_actor("builtin:walk", seconds=3.0, rate_hz=60.0, rng=3).xyz_m
+    frames, _ = project_dots(cams, xyz, noise_px=0.1, occlude=True, seed=2)
+    rng = np.random.default_rng(0)
+    lr = LiveReconstructor(cams)
+    lr.grouper.verify = True
+    n_pts = 0
+    for k, fr in enumerate(frames):
+        uv = {}
+        for i, c in enumerate(cams):
+            d = np.asarray(fr[i], float).reshape(-1, 2)
+            d = d[rng.random(len(d)) > 0.05]  # dropped dots break segments
+            if k % 17 == 5:
+                d = np.vstack([d, rng.uniform(0, 600, (2, 2))])  # strays
+            uv[c.id] = d
+        out = lr.step(k, uv)
+        n_pts += int(np.isfinite(out.xyz_m[:, 0]).sum()) + len(out.unlabeled_m)
+    assert n_pts > 10 * len(frames)
