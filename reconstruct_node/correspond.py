@@ -458,11 +458,11 @@ class Grouper:
         xy_all = np.concatenate([np.asarray(a, float).reshape(-1, 2) for a in xy])
         d_all = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a in dirs])
         row_sid = list(where)  # the frame's segments in row order
-        row_cam = np.array([c for c, _ in where.values()], np.int64)
-        self._row = {s: i for i, s in enumerate(row_sid)}
+        row_cam = np.repeat(np.arange(self.C, dtype=np.int64), [len(a) for a in sids])
+        self._row = dict(zip(row_sid, range(n_dots)))
         self._xy_all, self._d_all, self._row_cam = xy_all, d_all, row_cam
-        T0 = self.table.t0
-        started_row = np.array([T0[s] >= t - 3 for s in row_sid], np.bool_)  # started lately
+        # segments started lately (the table has this frame's dots already: t0_a is their t0)
+        started_row = self.table.t0_a[np.array(row_sid, np.int64)] >= t - 3
         # B.28 of the candidates triangulated so far this frame, by their dots' rows (ckeys,
         # -1 where a camera has none): a candidate unchanged since the last check is not
         # triangulated again
@@ -738,24 +738,24 @@ class Grouper:
         """Constant-acceleration extrapolation (velocity only with 2 consecutive points, the
         last point with 1), all threads at once (same arithmetic as one by one); ``items``:
         (thread, history) pairs, default all of :attr:`history`."""
-        tids, x2, x1, x0, k, c1, c2 = [], [], [], [], [], [], []
+        tids, x2, x1, x0, c1, c2 = [], [], [], [], [], []
         for tid, h in (self.history.items() if items is None else items):
-            t2 = h[-1][0]
+            t2, p2 = h[-1]
             if t2 >= t or t - t2 > 2:
                 continue
             tids.append(tid)
-            p2 = h[-1][1]
             x2.append(p2)
             kk = t - t2
-            k.append(kk)
-            if len(h) >= 2 and h[-2][0] == t2 - 1:
-                x1.append(h[-2][1])
+            n = len(h)
+            if n >= 2 and h[-2][0] == t2 - 1:
+                p1 = h[-2][1]
+                x1.append(p1)
                 c1.append(kk)
-                if len(h) >= 3 and h[-3][0] == t2 - 2:
+                if n >= 3 and h[-3][0] == t2 - 2:
                     x0.append(h[-3][1])
                     c2.append(0.5 * kk * (kk + 1))
                 else:
-                    x0.append(h[-2][1])
+                    x0.append(p1)
                     c2.append(0.0)
             else:
                 x1.append(p2)
