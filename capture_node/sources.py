@@ -37,6 +37,7 @@ from __future__ import annotations
 import glob as _glob
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -294,6 +295,8 @@ def decode_frame(m: dict) -> tuple[np.ndarray, np.ndarray | None]:
 
 #: frames a paced simulated camera buffers before it overwrites the oldest (V4L2 buffer count)
 BUFFERS = 4
+#: give up the CPU to the runnable threads of the same priority (a no-op where unsupported)
+_yield = getattr(os, "sched_yield", lambda: None)
 
 
 class SimSource(FrameSource):
@@ -326,6 +329,11 @@ class SimSource(FrameSource):
 
     def read(self) -> Frame | None:
         if self.paced and self._prev is not None:
+            # the render below stands in for the camera's own exposure and readout, which cost a
+            # real camera's host nothing: the threads the last frame's send woke (ZeroMQ's I/O
+            # thread, at the node's priority under --realtime, where it could not preempt this
+            # one) run first, as they would while a camera's reader blocks for its next frame
+            _yield()
             # like a camera with BUFFERS buffers: a reader further behind loses the oldest
             due = int((time.time_ns() - self.sim.t0_ns) * 1e-9 * self.rate_hz)
             if due - (self._prev + 1) >= BUFFERS:

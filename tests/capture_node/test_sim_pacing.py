@@ -25,3 +25,20 @@ def test_epoch_aligns_frame_counters_across_cameras():
     assert abs(fa.index - fb.index) <= 2 and fa.index >= 25
     # the same index is the same instant for every camera
     assert (fa.t_ns - epoch) == round(fa.index / 60 * 1e9)
+
+
+def test_paced_sim_gives_way_before_rendering_the_next_frame(monkeypatch):
+    """A paced sim: camera yields the CPU before it renders (the render stands in for the
+    camera's own work): the threads the last send woke go first, also under SCHED_FIFO."""
+    import capture_node.sources as sources
+
+    calls = []
+    src = open_source("sim:builtin:walk?seconds=3&epoch_ns=%d" % time.time_ns(), camera="cam1",
+                      paced=True)
+    monkeypatch.setattr(sources, "_yield", lambda: calls.append(time.monotonic()))
+    frames = [src.read() for _ in range(4)]
+    assert [f.index for f in frames] == list(range(frames[0].index, frames[0].index + 4))
+    assert len(calls) == 3  # before each render after the first frame's
+    offline = open_source("sim:builtin:walk?seconds=3", camera="cam1", paced=False)
+    offline.read(), offline.read()
+    assert len(calls) == 3  # offline (lumocap detect) frames come as fast as they render
