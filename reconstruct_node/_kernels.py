@@ -646,6 +646,24 @@ def gather_candidates_ref(C, P, cs, ps, ix, xy_all, d_all):
     return X, D, np.isfinite(X[..., 0]), held
 
 
+@njit(cache=True, inline="always")
+def _two_nearest(d, i, n):
+    """The smallest and second smallest of ``d[i, :n]`` and the first column of the smallest
+    (0 when none is finite)."""
+    d1 = np.inf
+    d2 = np.inf
+    b = 0
+    for p in range(n):
+        v = d[i, p]
+        if v < d1:
+            d2 = d1
+            d1 = v
+            b = p
+        elif v < d2:
+            d2 = v
+    return d1, d2, b
+
+
 @njit(cache=True, error_model="numpy")
 def attach_choices(centers, cams, D, xyz, held, match_error_m, ambiguity_m):
     """Which lone rays may join which candidate (the grouper's attach step, before its
@@ -667,17 +685,7 @@ def attach_choices(centers, cams, D, xyz, held, match_error_m, ambiguity_m):
     best = np.zeros(L, np.int64)
     ok = np.zeros(L, np.bool_)
     for i in range(L):
-        d1 = np.inf
-        d2 = np.inf
-        b = 0
-        for p in range(P):
-            v = d[i, p]
-            if v < d1:
-                d2 = d1
-                d1 = v
-                b = p
-            elif v < d2:
-                d2 = v
+        d1, d2, b = _two_nearest(d, i, P)
         best[i] = b
         ok[i] = d1 < match_error_m and d2 > ambiguity_m
     out = ok.copy()
@@ -1280,17 +1288,7 @@ def predict_claims(d, cams, own_col, predict_m, amb):
             continue
         if Q == 0:
             continue
-        d1 = np.inf
-        d2 = np.inf
-        q = 0
-        for p in range(Q):
-            v = d[i, p]
-            if v < d1:
-                d2 = d1
-                d1 = v
-                q = p
-            elif v < d2:
-                d2 = v
+        d1, d2, q = _two_nearest(d, i, Q)
         if not d1 < predict_m:
             continue
         if Q > 1 and d2 < amb:
