@@ -292,8 +292,6 @@ def warm_up() -> None:
     match_dots_nb(np.zeros((1, 2)), np.ones(1, np.bool_), np.zeros((2, 2)), 1.5, 6.0, 2.0, 6.0,
                   True)
     drop_outliers_nb(P, xy, m, X, np.ones(2), 0.6)
-    gather_candidates(2, 1, np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
-                      np.zeros((1, 2)), np.zeros((1, 3)))
     attach_choices(c3, np.zeros(1, np.int64), D[0], np.ones((1, 3)), m, 0.007, 0.01)
     track_step_nb(np.zeros(1, np.int64), np.zeros((1, 3, 2)), np.ones(1, np.int64),
                   np.zeros((2, 2)), 1, True, 1.5, 6.0, 2.0, 6.0, True)
@@ -610,32 +608,11 @@ def drop_outliers_nb(P, xy, mask, X, f, outlier_px):
     return out, nbad
 
 
-@njit(cache=True, error_model="numpy")
-def gather_candidates(C, P, cs, ps, ix, xy_all, d_all):
-    """The grouper's candidate arrays: ``X (C, P, 2)``, ``D (C, P, 3)`` (NaN where unseen) and
-    ``mask (C, P)`` (finite ``X``), ``held (C, P)`` (a member of that camera), member k being
-    camera ``cs[k]`` of candidate ``ps[k]``, dot row ``ix[k]`` of ``xy_all (N, 2)`` /
-    ``d_all (N, 3)``.  Reference: :func:`gather_candidates_ref`."""
-    X = np.full((C, P, 2), np.nan)
-    D = np.full((C, P, 3), np.nan)
-    held = np.zeros((C, P), np.bool_)
-    for k in range(cs.shape[0]):
-        c, p, i = cs[k], ps[k], ix[k]
-        held[c, p] = True
-        X[c, p, 0] = xy_all[i, 0]
-        X[c, p, 1] = xy_all[i, 1]
-        D[c, p, 0] = d_all[i, 0]
-        D[c, p, 1] = d_all[i, 1]
-        D[c, p, 2] = d_all[i, 2]
-    mask = np.zeros((C, P), np.bool_)
-    for c in range(C):
-        for p in range(P):
-            mask[c, p] = np.isfinite(X[c, p, 0])
-    return X, D, mask, held
-
-
 def gather_candidates_ref(C, P, cs, ps, ix, xy_all, d_all):
-    """numpy reference of :func:`gather_candidates` (the grouper's former fancy assignment)."""
+    """The grouper's candidate arrays (numpy; the former fancy assignment, part of
+    :func:`build_candidates_ref`): ``X (C, P, 2)``, ``D (C, P, 3)`` (NaN where unseen), ``mask
+    (C, P)`` (finite ``X``), ``held (C, P)`` (a member of that camera), member k being camera
+    ``cs[k]`` of candidate ``ps[k]``, dot row ``ix[k]`` of ``xy_all (N, 2)`` / ``d_all (N, 3)``."""
     X = np.full((C, P, 2), np.nan)
     D = np.full((C, P, 3), np.nan)
     held = np.zeros((C, P), bool)
@@ -1029,7 +1006,7 @@ def build_candidates(C, tids, row_tid, row_cam, started_row, pred_tids, xy_all, 
     candidate with the same rows is not triangulated again, the others are (eq. B.28 per
     point, :func:`triangulate_nview_nb`'s arithmetic) and appended (capacity: ``nc + P``).
     Returns ``X (C, P, 2)``, ``D (C, P, 3)``, ``mask``, ``held`` (as
-    :func:`gather_candidates`), ``recent`` (candidates in ``pred_tids`` holding a lately
+    :func:`gather_candidates_ref`), ``recent`` (candidates in ``pred_tids`` holding a lately
     started segment, ascending), ``X0 (P, 3)`` and the new ``nc``.  Reference:
     :func:`build_candidates_ref`."""
     P = tids.shape[0]

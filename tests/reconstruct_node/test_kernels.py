@@ -202,29 +202,6 @@ def test_drop_outliers_kernel_matches_reference():
     assert n_dropped > 0
 
 
-def test_gather_candidates_matches_reference():
-    from reconstruct_node._kernels import gather_candidates, gather_candidates_ref
-
-    rng = np.random.default_rng(7)
-    for P in (0, 1, 9):
-        xy_all = rng.normal(size=(40, 2))
-        d_all = rng.normal(size=(40, 3))
-        xy_all[3] = np.nan
-        cs, ps, ix = [], [], []
-        for p in range(P):
-            for c in rng.choice(4, int(rng.integers(1, 5)), replace=False):
-                cs.append(int(c))
-                ps.append(p)
-                ix.append(int(rng.integers(0, 40)))
-        a = [np.array(v, np.int64) for v in (cs, ps, ix)]
-        got = gather_candidates(4, P, *a, xy_all, d_all)
-        ref = gather_candidates_ref(4, P, *a, xy_all, d_all)
-        assert len(got) == len(ref) == 4
-        for g_, r_ in zip(got, ref):
-            assert g_.shape == r_.shape
-            np.testing.assert_array_equal(g_, r_)
-
-
 def test_attach_choices_matches_reference():
     from reconstruct_node._kernels import attach_choices, attach_choices_ref
 
