@@ -180,6 +180,19 @@ def _solve_point_nb(P, xy, mask, n, o, A):
 
 
 @njit(cache=True, error_model="numpy")
+def _tri_point(P, xy, mask, n, A, zero):
+    """Eq. B.28 of point ``n`` of ``xy (C, N, 2)``: two solves, the second with the origin at
+    the first estimate; (x, y, z), NaN with fewer than two views (``A``, ``zero``: scratch)."""
+    X0 = _solve_point_nb(P, xy, mask, n, zero, A)
+    if not (np.isfinite(X0[0]) and np.isfinite(X0[1]) and np.isfinite(X0[2])):
+        if np.isnan(X0[0]):
+            return np.nan, np.nan, np.nan  # fewer than two views
+        X0 = zero
+    X = _solve_point_nb(P, xy, mask, n, X0, A)
+    return X[0], X[1], X[2]
+
+
+@njit(cache=True, error_model="numpy")
 def triangulate_nview_nb(P, xy, mask):
     """Kernel of eq. B.28: P (C, 3, 4), xy (C, N, 2), mask (C, N) bool -> (N, 3).
 
@@ -187,18 +200,11 @@ def triangulate_nview_nb(P, xy, mask):
     as :func:`reconstruct_node.triangulate.triangulate_nview` (origin independence).
     """
     N = xy.shape[1]
-    out = np.full((N, 3), np.nan)
+    out = np.empty((N, 3))
     A = np.zeros((4, 4))
     zero = np.zeros(3)
     for n in range(N):
-        X0 = _solve_point_nb(P, xy, mask, n, zero, A)
-        if not (np.isfinite(X0[0]) and np.isfinite(X0[1]) and np.isfinite(X0[2])):
-            if np.isnan(X0[0]):
-                continue  # fewer than two views
-            X0 = zero
-        X = _solve_point_nb(P, xy, mask, n, X0, A)
-        for j in range(3):
-            out[n, j] = X[j]
+        out[n, 0], out[n, 1], out[n, 2] = _tri_point(P, xy, mask, n, A, zero)
     return out
 
 
@@ -1060,18 +1066,7 @@ def build_candidates(C, tids, row_tid, row_cam, started_row, pred_tids, xy_all, 
             for j in range(3):
                 X0[p, j] = cX[hit, j]
             continue
-        # triangulate_nview_nb's loop body for this point
-        Xa = _solve_point_nb(Rt, X, mask, p, zero, A)
-        out0, out1, out2 = np.nan, np.nan, np.nan
-        two = True
-        if not (np.isfinite(Xa[0]) and np.isfinite(Xa[1]) and np.isfinite(Xa[2])):
-            if np.isnan(Xa[0]):
-                two = False  # fewer than two views
-            else:
-                Xa = zero
-        if two:
-            Xb = _solve_point_nb(Rt, X, mask, p, Xa, A)
-            out0, out1, out2 = Xb[0], Xb[1], Xb[2]
+        out0, out1, out2 = _tri_point(Rt, X, mask, p, A, zero)
         X0[p, 0] = out0
         X0[p, 1] = out1
         X0[p, 2] = out2
@@ -1166,21 +1161,6 @@ def segments_conflict_ref(A, B, cam, t0, n):
 
 
 @njit(cache=True, error_model="numpy")
-def _tri_point(Rt, xy, mask, p, A, zero):
-    """:func:`triangulate_nview_nb` of point ``p`` of ``xy (C, P, 2)`` alone (same arithmetic)."""
-    Xa = _solve_point_nb(Rt, xy, mask, p, zero, A)
-    out = np.full(3, np.nan)
-    if not (np.isfinite(Xa[0]) and np.isfinite(Xa[1]) and np.isfinite(Xa[2])):
-        if np.isnan(Xa[0]):
-            return out  # fewer than two views
-        Xa = zero
-    Xb = _solve_point_nb(Rt, xy, mask, p, Xa, A)
-    for j in range(3):
-        out[j] = Xb[j]
-    return out
-
-
-@njit(cache=True, error_model="numpy")
 def attach_select(centers, Rt, cams, Dl, xyl, xyz, X, D, held, match_error_m, ambiguity_m,
                   attach_m):
     """The grouper's attach choice with its geometric test: :func:`attach_choices`, then, for
@@ -1212,7 +1192,7 @@ def attach_select(centers, Rt, cams, Dl, xyl, xyz, X, D, held, match_error_m, am
             d1[c, j] = Dl[i, j]
         for c in range(C):
             m1[c, 0] = np.isfinite(xy1[c, 0, 0]) and np.isfinite(xy1[c, 0, 1])
-        Xc = _tri_point(Rt, xy1, m1, 0, A, zero)
+        Xc = _tri_point(Rt, xy1, m1, 0, A, zero)  # (x, y, z)
         seen = False
         good = True
         for c in range(C):
@@ -1346,7 +1326,8 @@ def rays_point(Rt, centers, cams, xy, D):
         xy1[cams[i], 0, 1] = xy[i, 1]
     for c in range(C):
         m1[c, 0] = np.isfinite(xy1[c, 0, 0]) and np.isfinite(xy1[c, 0, 1])
-    X = _tri_point(Rt, xy1, m1, 0, np.zeros((4, 4)), np.zeros(3))
+    X = np.empty(3)
+    X[0], X[1], X[2] = _tri_point(Rt, xy1, m1, 0, np.zeros((4, 4)), np.zeros(3))
     dmax = np.nan
     for i in range(cams.shape[0]):
         e = _ray_dist(centers, cams[i], D[i, 0], D[i, 1], D[i, 2], X)
