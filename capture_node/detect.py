@@ -51,6 +51,7 @@ BACKGROUND_EVERY = 30
 BACKGROUND_STRIDE = 8
 _STORE_FACTOR = 4
 _U8 = np.dtype(np.uint8)
+_U8_NUM = _U8.num  # detect() dispatches on the dtype number
 _U16 = np.dtype(np.uint16)
 _U64 = np.dtype(np.uint64)
 
@@ -222,7 +223,7 @@ class Detector:
         self._dots = np.zeros((self.max_dots, 3), np.float32)
         self._auto = self._auto_bg or self._auto_thr
         self._entry = {}
-        if not (self._auto_bg or self._auto_thr):
+        if not self._auto:
             self._set_levels()
 
     def restart_background(self) -> None:
@@ -246,8 +247,8 @@ class Detector:
         :meth:`restart_background`) is still estimated inside :meth:`detect`.  Returns whether
         the estimate ran.
         """
-        if (self._frames == 0 or self._frames % BACKGROUND_EVERY or self._bg_ahead
-                or not (self._auto_bg or self._auto_thr)):
+        if (not self._auto or self._frames == 0 or self._frames % BACKGROUND_EVERY
+                or self._bg_ahead):
             return False
         self._update_background(_check_frame(frame, self.width, self.height))
         self._set_levels()
@@ -333,7 +334,7 @@ class Detector:
         fn = self._entry.get(dt)
         if fn is None:
             fn = self._entry_point(dt, self._args(frame, dt))
-        if dt == 2 and self._word_path:  # uint8 (_U8.num): the word path
+        if dt == _U8_NUM and self._word_path:  # uint8: the word path
             p[11] = 1.0
             k, over, rej, n = fn(frame, frame.view(_U64), self._bg, self._mask, p, self._visit,
                                  self._out, self._dots)
@@ -350,7 +351,7 @@ class Detector:
 
     def _args(self, frame, dt):
         """The kernel's arguments for a frame of dtype number ``dt`` (for its typing)."""
-        words = frame.view(_U64) if dt == _U8.num and self._word_path else self._nowords
+        words = frame.view(_U64) if dt == _U8_NUM and self._word_path else self._nowords
         return (frame, words, self._bg, self._mask, self._params, self._visit, self._out,
                 self._dots)
 
