@@ -287,6 +287,12 @@ def _node_frames(log: "_Log") -> int:
     return int((st.get("frames") or 0) - (log.base.get("frames") or 0))
 
 
+def _capture_nodes(log: "_Log") -> dict:
+    """The capture nodes' own latency and drops (their last status)."""
+    return {n: {k: s.get(k) for k in ("latency_p50_ms", "latency_p99_ms", "dropped", "frames")}
+            for n, s in log.status.items() if n.startswith("capture")}
+
+
 def _read_logs(tmp: Path, cams):
     """The capture nodes' ``--latency-log`` ({cam: (N, 4)}) and the node's (reads, frames, cam
     ids), or None when one is missing (a process killed before it wrote it)."""
@@ -323,14 +329,12 @@ def log_counts(log: "_Log", cap: dict, reads, frames, cam_ids, t0_ns: int,
         sent.setdefault(t, set()).add(cam)
     per_cam = {c: sum(1 for (_, cc) in pub if cc == c) for c in sorted(cap)}
     read = {(int(t), cam_ids[int(i)]) for t, i, _ in reads.tolist() if 0 <= i < len(cam_ids)}
-    caps = {n: {k: s.get(k) for k in ("latency_p50_ms", "latency_p99_ms", "dropped", "frames")}
-            for n, s in log.status.items() if n.startswith("capture")}
     return {"frames_sent": len(sent),
             "frames_not_published": len(set(sent) - set(log.t_markers)),
             "frames_all_cameras": sum(len(v) == len(cap) for v in sent.values()),
             "frames_sent_per_camera": per_cam,
             "messages_sent_not_read_by_node": len(set(pub) - read),
-            "capture_nodes": caps}
+            "capture_nodes": _capture_nodes(log)}
 
 
 def log_split(log: "_Log", cap: dict, reads, frames, cam_ids, t0_ns: int,
@@ -356,7 +360,10 @@ def log_split(log: "_Log", cap: dict, reads, frames, cam_ids, t0_ns: int,
     newest: dict[int, int] = {}
     for (t, _), p in pub.items():
         newest[t] = max(newest.get(t, 0), p)
-    fr = frames[np.isin(frames[:, 0], np.fromiter(newest, np.int64, len(newest)))]         if len(frames) and newest else frames[:0]
+    if len(frames) and newest:
+        fr = frames[np.isin(frames[:, 0], np.fromiter(newest, np.int64, len(newest)))]
+    else:
+        fr = frames[:0]
     t, last, sent = fr[:, 0], fr[:, 2], fr[:, 6]
     nw = np.array([newest[int(x)] for x in t], np.int64)
     win = {c: a[(a[:, 0] + a[:, 1] >= t0_ns) & (a[:, 0] + a[:, 1] < t_stop)]
@@ -389,14 +396,12 @@ def capture_counts(log: "_Log") -> dict:
     opened and whose markers just after is neither sent nor missing.
     """
     any_cam = len(set().union(*log.dots.values())) if log.dots else 0
-    caps = {n: {k: s.get(k) for k in ("latency_p50_ms", "latency_p99_ms", "dropped", "frames")}
-            for n, s in log.status.items() if n.startswith("capture")}
     return {"frames_sent": any_cam,
             "frames_not_published": len(set(log.dots_here) - set(log.t_markers)),
             "frames_all_cameras":
             len(set.intersection(*log.dots.values())) if log.dots else 0,
             "frames_sent_per_camera": {k: len(v) for k, v in sorted(log.dots.items())},
-            "capture_nodes": caps}
+            "capture_nodes": _capture_nodes(log)}
 
 
 def run_replay(args, tmp: Path, log_holder: list) -> dict:
