@@ -214,7 +214,7 @@ def open_node_source(s: Settings, args):
 
 
 def run(args) -> int:
-    from common.transport import Heartbeat, Publisher, install_signal_handlers
+    from common.transport import Heartbeat, Publisher, install_signal_handlers, set_realtime
 
     from .cli import load_mask
     from .pipeline import after_publish, make_state, step
@@ -234,6 +234,13 @@ def run(args) -> int:
     state = make_state(s.id, w, h, threshold=s.threshold, estimator=s.estimator, mask=mask,
                        max_dots=s.max_dots, frames=s.frames, frame_decimate=s.frame_decimate)
     node = f"capture-{s.id}"
+    # compile/load the kernels before the first frame counts (and before real time)
+    import numpy as np
+
+    state.detector.detect(np.zeros((h, w), np.uint8))
+    state.detector.restart_background()  # the blank frame is no background estimate
+    if args.realtime:  # before the first socket: the ZeroMQ threads start with it
+        set_realtime(args.realtime, reset_on_fork=False)  # the trigger thread inherits it
     pub = Publisher(s.publish, bind=s.bind or None)
     hb = Heartbeat(node, "capture")
     trig = None
@@ -243,11 +250,6 @@ def run(args) -> int:
         tcfg = s.trigger
         trig = TriggerThread(lambda: Trigger(tcfg.vendor_id, tcfg.product_id))
     stop = install_signal_handlers()
-    # compile/load the kernels before the first frame counts
-    import numpy as np
-
-    state.detector.detect(np.zeros((h, w), np.uint8))
-    state.detector.restart_background()  # the blank frame is no background estimate
     end = time.monotonic() + args.seconds if args.seconds > 0 else None
     log.info("%s: %s -> %s (%dx%d @ %.0f Hz)", node, s.source, s.publish, w, h, s.fps)
     lat_ns = array("q")  # capture->publish of every published frame
@@ -257,9 +259,7 @@ def run(args) -> int:
     cpu_log = array("q") if args.latency_log else None
     thread_time_ns = time.thread_time_ns
     _set_timer_slack(TIMER_SLACK_NS)
-    if args.realtime:
-        _set_realtime(args.realtime)
-    elif args.sched_slice_us > 0:
+    if not args.realtime and args.sched_slice_us > 0:
         _set_sched_slice(int(args.sched_slice_us * 1000))
     # everything allocated so far lives as long as the node: out of the collector's sight, so
     # that a full collection scans only what the loop allocates (~1 ms, not ~50 ms)
@@ -384,19 +384,6 @@ def _set_sched_slice(ns: int) -> None:
 
 
 _SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
-
-
-def _set_realtime(prio: int) -> None:
-    """SCHED_FIFO at ``prio`` for every thread of the node (the kernel's RT throttling still
-    leaves 5 % of each CPU to the rest); without the privilege: a warning, the node goes on."""
-    if not hasattr(os, "sched_setscheduler"):
-        log.warning("--realtime: not supported on this platform")
-        return
-    try:
-        for tid in (int(t) for t in os.listdir("/proc/self/task")):
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
-    except (OSError, ValueError) as e:
-        log.warning("--realtime %d: %s (the node runs at normal priority)", prio, e)
 
 
 def _status(hb, pub, state, trig, force=False) -> None:

@@ -40,6 +40,42 @@ def context() -> zmq.Context:
     return zmq.Context.instance()
 
 
+def set_realtime(prio: int, reset_on_fork: bool = True) -> bool:
+    """SCHED_FIFO at ``prio`` for a node: this thread, the threads already there (numpy's
+    BLAS pool, ...; not ZeroMQ's) and, when that is permitted, the ZeroMQ threads the context
+    starts with its first socket (ZMQ_THREAD_SCHED_POLICY / PRIORITY: each sets its own at its
+    start; changing a ZeroMQ thread's policy from outside while it starts makes libzmq abort).
+    Call it before the first socket.  ``reset_on_fork``: processes (and threads) started later
+    run at normal priority (the reconstruct node's labelling worker); False: they inherit it
+    (the capture node's trigger thread).  The kernel's RT throttling still leaves 5 % of each
+    CPU to the rest.  Without the privilege (CAP_SYS_NICE or an RLIMIT_RTPRIO, e.g. a unit's
+    ``LimitRTPRIO``): a warning, False, the node goes on at normal priority."""
+    import os
+
+    if not hasattr(os, "sched_setscheduler"):
+        log.warning("--realtime: not supported on this platform")
+        return False
+    policy = os.SCHED_FIFO | (getattr(os, "SCHED_RESET_ON_FORK", 0) if reset_on_fork else 0)
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(prio))
+    except (OSError, ValueError) as e:
+        log.warning("--realtime %d: %s (the node runs at normal priority)", prio, e)
+        return False
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                if f.read().startswith("ZMQbg"):
+                    continue
+            os.sched_setscheduler(int(tid), policy, os.sched_param(prio))
+        except (OSError, ValueError):
+            pass  # a thread that ended meanwhile
+    ctx = context()
+    ctx.set(zmq.THREAD_SCHED_POLICY, os.SCHED_FIFO)
+    ctx.set(zmq.THREAD_PRIORITY, prio)
+    log.info("SCHED_FIFO %d for the loop and the ZeroMQ threads", prio)
+    return True
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free a moment ago (for tests and the demo)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

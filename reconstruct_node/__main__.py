@@ -23,6 +23,8 @@ from pathlib import Path
 
 from common.errors import InputError
 
+from common.transport import set_realtime  # noqa: F401 (the node's --realtime; tests)
+
 log = logging.getLogger("reconstruct-node")
 POLL_MS = 2
 
@@ -225,44 +227,6 @@ class ReconstructNode:
         if self.prepare_ahead:
             self._prepare()
         return out
-
-
-def set_realtime(prio: int) -> bool:
-    """SCHED_FIFO at ``prio`` for the threads of this process, reset on fork (a worker process started
-    from it later runs at normal priority) and, when that is permitted, for the ZeroMQ threads
-    the context starts with its first socket (ZMQ_THREAD_SCHED_POLICY / PRIORITY: each sets
-    its own at its start; changing a ZeroMQ thread's policy from outside while it starts makes
-    libzmq abort).  Call it before the first socket.  The kernel's RT throttling still leaves
-    5 % of each CPU to the rest.  Without the privilege: a warning, False, the node goes on at
-    normal priority."""
-    if not hasattr(os, "sched_setscheduler"):
-        log.warning("--realtime: not supported on this platform")
-        return False
-    policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
-    try:
-        os.sched_setscheduler(0, policy, os.sched_param(prio))
-    except (OSError, ValueError) as e:
-        log.warning("--realtime %d: %s (the node runs at normal priority)", prio, e)
-        return False
-    # the threads already there (numpy's BLAS pool, ...), not ZeroMQ's (never touched from
-    # outside; they exist only when a socket was made before this call)
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            with open(f"/proc/self/task/{tid}/comm") as f:
-                if f.read().startswith("ZMQbg"):
-                    continue
-            os.sched_setscheduler(int(tid), policy, os.sched_param(prio))
-        except (OSError, ValueError):
-            pass  # a thread that ended meanwhile
-    import zmq
-
-    from common.transport import context
-
-    ctx = context()
-    ctx.set(zmq.THREAD_SCHED_POLICY, os.SCHED_FIFO)
-    ctx.set(zmq.THREAD_PRIORITY, prio)
-    log.info("SCHED_FIFO %d for the loop and the ZeroMQ threads", prio)
-    return True
 
 
 def main(argv: list[str] | None = None) -> int:

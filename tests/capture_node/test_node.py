@@ -509,8 +509,8 @@ cap_eff = int([l for l in open("/proc/self/status") if l.startswith("CapEff")][0
 go = threading.Event()
 th = threading.Thread(target=go.wait, daemon=True)
 th.start()
-import capture_node.__main__ as m
-m._set_realtime(10)
+from common.transport import set_realtime
+set_realtime(10, reset_on_fork=False)  # as capture_node.__main__.run does
 print("RESULT", os.sched_getscheduler(0), os.sched_getscheduler(th.native_id),
       os.sched_getparam(0).sched_priority, (cap_eff >> 23) & 1)
 go.set()
@@ -518,7 +518,7 @@ go.set()
 
 
 def _realtime_child(rtprio: int):
-    """_set_realtime(10) in a child without CAP_SYS_NICE (dropped from root's bounding set) and
+    """The capture node's set_realtime(10) in a child without CAP_SYS_NICE (dropped from root's bounding set) and
     RLIMIT_RTPRIO = rtprio: (stdout lines, RESULT fields)."""
     import ctypes
     import resource
