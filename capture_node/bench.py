@@ -4,10 +4,17 @@ Speed rows (``impl`` = the numba detector with the default estimator, ``baseline
 OpenCV pipeline measured in the same run: ``cv2.sepFilter2D`` [1 2 1] blur, ``cv2.dilate`` 3x3,
 compare, ``np.nonzero`` and a numpy log-parabola refinement): 320x240, 640x480 and 1280x720 with 18
 and 40 markers, and a 4-camera tick (four 640x480 frames with 18 markers).  Frames rotate through a
-pool bigger than the L2 cache, so each frame is read from L3/DRAM as a freshly captured frame
-would be; ``floor_ms`` is one vectorised read of the same frames (the memory floor), ``floor_x`` the
-detector time over it.  ``*_min`` fields are the fastest pass (least disturbed on a shared
-machine), the others the median pass.
+pool bigger than the L2 cache but inside the L3 (8 MB), so each frame is read from the L3;
+``floor_ms`` is one vectorised read of the same frames (the memory floor of that pool, an L3
+read), ``floor_x`` the detector time over it.  ``*_min`` fields are the fastest pass (least
+disturbed on a shared machine), the others the median pass.
+
+DRAM case (``dram_*`` fields, 640x480 and 1280x720): a freshly captured frame arrives by DMA in
+DRAM, not in the L3, so the same detector and the same floor are also timed on a pool bigger than
+the L3 (96 MB: every frame comes from DRAM), their passes alternated (detector, floor, detector,
+...) so that both see the same disturbance: ``dram_ms``, ``dram_floor_ms`` and ``dram_floor_x`` =
+``dram_ms / dram_floor_ms`` (median passes; ``*_min`` the fastest).  The L3 columns keep their
+meaning.
 
 Accuracy rows (``bench = detect-accuracy``): per estimator, RMS and max error per axis against
 the ground truth of rendered spots (pixel-integrated Gaussians, FWHM 3 px, peaks 120-220 DN,
@@ -26,12 +33,15 @@ import numpy as np
 from . import spots
 from .detect import ESTIMATORS, Detector
 
-POOL_BYTES = 8 << 20  # > L2: frames come from L3/DRAM
+POOL_BYTES = 8 << 20  # > L2, < L3 (32 MB here): frames come from the L3
 SIZES = ((320, 240), (640, 480), (1280, 720))
+DRAM_POOL_BYTES = 96 << 20  # > L3: frames come from DRAM, as a frame just captured by DMA
+DRAM_SIZES = ((640, 480), (1280, 720))
 
 
-def _pool(width, height, n_markers, rng, min_frames=4):
-    n = max(min_frames, int(math.ceil(POOL_BYTES / (width * height))))
+def _pool(width, height, n_markers, rng, min_frames=4, pool_bytes=None):
+    nbytes = POOL_BYTES if pool_bytes is None else pool_bytes
+    n = max(min_frames, int(math.ceil(nbytes / (width * height))))
     base = [spots.render((height, width), n_markers, rng)[0] for _ in range(4)]
     # distinct frames (memory) from a few renders: rolled copies keep the spots' statistics
     return [np.ascontiguousarray(np.roll(base[i % 4], 7 * i, axis=1)) for i in range(n)]
@@ -53,6 +63,21 @@ def _time_pool(fn, pool, repeat, with_min=False):
     if with_min:
         return float(np.median(runs)), float(np.min(runs))
     return float(np.median(runs))
+
+
+def _time_pool_alternated(fns, pool, repeat):
+    """(median, min) ms per frame of each fn over the pool, their passes alternated."""
+    for fn in fns:
+        for f in pool[:4]:
+            fn(f)
+    runs = [[] for _ in fns]
+    for _ in range(repeat):
+        for fn, r in zip(fns, runs):
+            t0 = time.perf_counter()
+            for f in pool:
+                fn(f)
+            r.append((time.perf_counter() - t0) / len(pool) * 1e3)
+    return [(float(np.median(r)), float(np.min(r))) for r in runs]
 
 
 class OpenCVBaseline:
@@ -107,6 +132,17 @@ def speed_rows(quick: bool) -> list[dict]:
                          "per_s": 1e3 / ms, "ms_min": ms_min, "baseline_ms_min": base_min,
                          "floor_ms_min": floor_min, "speedup_min": base_min / ms_min,
                          "floor_x_min": ms_min / floor_min})
+        if (w, h) in DRAM_SIZES:
+            del pool
+            # its own generator: the L3 pools of the later cases stay the frames they were
+            dpool = _pool(w, h, n, np.random.default_rng((w, h, n)), pool_bytes=DRAM_POOL_BYTES)
+            (dms, dms_min), (dlms, dlms_min), (dfl, dfl_min) = _time_pool_alternated(
+                (det.detect, fast.detect, frame_max), dpool, repeat)
+            del dpool
+            for r, m, m_min in ((rows[-2], dms, dms_min), (rows[-1], dlms, dlms_min)):
+                r.update({"dram_ms": m, "dram_floor_ms": dfl, "dram_floor_x": m / dfl,
+                          "dram_ms_min": m_min, "dram_floor_ms_min": dfl_min,
+                          "dram_floor_x_min": m_min / dfl_min})
         print(f"detect {w}x{h} n={n}: done", file=sys.stderr, flush=True)
     # a 4-camera tick: four different 640x480 frames, 18 markers each
     pool = _pool(640, 480, 18, rng, min_frames=16)
