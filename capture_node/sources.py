@@ -34,6 +34,7 @@ by as much, so frames lost during an outage are counted too.
 """
 from __future__ import annotations
 
+import collections
 import glob as _glob
 import logging
 import math
@@ -295,6 +296,14 @@ def decode_frame(m: dict) -> tuple[np.ndarray, np.ndarray | None]:
 
 #: frames a paced simulated camera buffers before it overwrites the oldest (V4L2 buffer count)
 BUFFERS = 4
+#: a paced simulated camera renders its next frame this long before the frame is due, at least
+#: (s): in the quiet end of the frame period, not right after its last send, when the other
+#: cameras' detection and the reconstruct node's step of that frame need the CPUs
+RENDER_LEAD_MIN_S = 0.002
+#: ... and at least this many times its slowest render (wall) of the last RENDER_WINDOW frames;
+#: a lead of a period or more renders right after the send
+RENDER_LEAD_FACTOR = 3.0
+RENDER_WINDOW = 64
 #: give up the CPU to the runnable threads of the same priority (a no-op where unsupported)
 _yield = getattr(os, "sched_yield", lambda: None)
 
@@ -304,10 +313,19 @@ class SimSource(FrameSource):
 
     ``paced`` (the node) delivers frames at their times like a camera; offline (``lumocap
     detect``) they come as fast as they are rendered with ``t_ns = index / rate``.
+
+    Paced, the render stands in for a camera's exposure and readout, which cost a real
+    camera's host nothing: the next frame is rendered :attr:`render_lead_s` before it is due
+    (the slowest recent render times ``RENDER_LEAD_FACTOR``, at least ``RENDER_LEAD_MIN_S``),
+    so that it falls in the quiet part of the period, then the source sleeps to the due time.
+    A render that cannot start that early (high rates, slow renders) starts right after the
+    last frame's send, after giving way to the threads the send woke; a late render delays its
+    frame, it never drops it.  A reader more than ``BUFFERS`` frames behind loses the oldest
+    (as a V4L2 camera does).  ``clock_ns`` and ``sleep`` are injectable for tests.
     """
 
     def __init__(self, spec: str, cam_id: str, rate_hz: float, paced: bool = False,
-                 offset_s: float | None = None):
+                 offset_s: float | None = None, clock_ns=time.time_ns, sleep=time.sleep):
         try:
             from common.sim.frames import SimFrameSource
         except ImportError as e:
@@ -322,40 +340,64 @@ class SimSource(FrameSource):
         self.has_epoch = getattr(self.sim, "epoch_ns", None) is not None
         self.width, self.height = int(self.sim.width), int(self.sim.height)
         self.rate_hz = float(self.sim.rate_hz)
+        self.clock_ns, self.sleep = clock_ns, sleep
+        self._period_ns = 1e9 / self.rate_hz
         self._it = iter(self.sim)
         self._prev = None
+        self._prev_t = None  # due time (ns) of the last frame delivered
         self._t0 = None
         self._n = 0
+        self._render_ns = collections.deque(maxlen=RENDER_WINDOW)  # recent renders (wall)
+        self.renders_early = 0  # renders started at the lead time (else right after the send)
+
+    @property
+    def render_lead_s(self) -> float:
+        """How long before its due time the next frame is rendered (s)."""
+        slow = max(self._render_ns) * 1e-9 if self._render_ns else 0.0
+        return max(RENDER_LEAD_MIN_S, RENDER_LEAD_FACTOR * slow)
 
     def read(self) -> Frame | None:
-        if self.paced and self._prev is not None:
-            # the render below stands in for the camera's own exposure and readout, which cost a
-            # real camera's host nothing: the threads the last frame's send woke (ZeroMQ's I/O
-            # thread, at the node's priority under --realtime, where it could not preempt this
-            # one) run first, as they would while a camera's reader blocks for its next frame
-            _yield()
+        paced = self.paced
+        if paced and self._prev is not None:
+            now = self.clock_ns()
             # like a camera with BUFFERS buffers: a reader further behind loses the oldest
-            due = int((time.time_ns() - self.sim.t0_ns) * 1e-9 * self.rate_hz)
-            if due - (self._prev + 1) >= BUFFERS:
-                self.sim.skip_to = due - BUFFERS + 1
+            n_due = int((now - self._prev_t) / self._period_ns)  # frames after _prev due by now
+            if n_due - 1 >= BUFFERS:
+                self.sim.skip_to = self._prev + n_due - BUFFERS + 1
+            # the next frame is due a period after the last one at the earliest (a dropped
+            # frame of the simulator makes it later): render it the lead time before that
+            start = self._prev_t + self._period_ns - self.render_lead_s * 1e9
+            if start > now:
+                self.renders_early += 1
+                self.sleep((start - now) * 1e-9)
+            else:
+                # no quiet time left: the threads the last frame's send woke (ZeroMQ's I/O
+                # thread, at the node's priority under --realtime, where it could not preempt
+                # this one) run first, as they would while a camera's reader blocks
+                _yield()
+        r0 = self.clock_ns() if paced else 0
         try:
             k, t_ns, img = next(self._it)
         except StopIteration:
             self.state = "ended"
             return None
-        if self.paced and not self.has_epoch:
-            now = time.time_ns()
-            # the first frame is "now"; during start-up (lazy initialisations of the renderer)
-            # a frame more than 2 periods late re-anchors the clock instead of piling up latency
-            if self._t0 is None or (self._n < STARTUP_FRAMES
-                                    and now - (t_ns + self._t0) > 2e9 / self.rate_hz):
-                self._t0 = now - t_ns
-            t_ns += self._t0
-        self._n += 1
-        if self.paced:
-            wait = (t_ns - time.time_ns()) * 1e-9
+        if paced:
+            now = self.clock_ns()
+            if self._prev is not None:
+                self._render_ns.append(now - r0)
+            if not self.has_epoch:
+                # the first frame is "now"; during start-up (lazy initialisations of the
+                # renderer) a frame more than 2 periods late re-anchors the clock instead of
+                # piling up latency
+                if self._t0 is None or (self._n < STARTUP_FRAMES
+                                        and now - (t_ns + self._t0) > 2 * self._period_ns):
+                    self._t0 = now - t_ns
+                t_ns += self._t0
+            wait = (t_ns - now) * 1e-9
             if wait > 0:
-                time.sleep(wait)
+                self.sleep(wait)
+            self._prev_t = t_ns
+        self._n += 1
         d = 0 if self._prev is None else max(0, k - self._prev - 1)
         self._prev = k
         return Frame(int(k), int(t_ns), np.ascontiguousarray(img), d)
