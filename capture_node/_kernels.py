@@ -1103,17 +1103,23 @@ def _brightest(out, n, k):
 
 
 @njit(cache=True)
-def detect_select(img, words, bg, mask, params, visit, out, dots):
+def detect_select(img, bg, mask, params, visit, out, dots):
     """:func:`detect_frame`, then the ``max_dots`` brightest in raster order into ``dots``
     ((>= max_dots, 3) float32, owned by the caller: no allocation per call for the result).
 
-    ``params[11]`` and ``params[12]`` are the flags ``use_words`` and ``use_mask`` (packed with
-    the other parameters: fewer arguments for numba to unbox).  Returns (N, overflow, rejected,
-    found): the dots are ``dots[:N]``; ``params[8]`` gets the last flood id used.
+    ``params[11]`` is 1 when the frame width is a multiple of 8 (then a uint8 frame takes the
+    word path, its uint64 view made here rather than by the caller: one array less to make in
+    Python and to unbox), ``params[12]`` the flag ``use_mask`` (packed with the other
+    parameters: fewer arguments for numba to unbox).  Returns (N, overflow, rejected, found):
+    the dots are ``dots[:N]``; ``params[8]`` gets the last flood id used.
     """
     max_dots = int(params[7])
-    use_words = params[11] != 0.0
+    use_words = params[11] != 0.0 and img.itemsize == 1
     use_mask = params[12] != 0.0
+    if use_words:
+        words = img.view(np.uint64)
+    else:  # not read: 8 bytes of the frame as a (1, 1) word array of the same type
+        words = img.reshape(-1)[:8 // img.itemsize].view(np.uint64).reshape(1, 1)
     n, rej, _ = detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out)
     stored = min(n, out.shape[0])
     # rows are found in raster order; (hand-written sorts here: numba's np.sort / np.argsort

@@ -51,9 +51,7 @@ BACKGROUND_EVERY = 30
 BACKGROUND_STRIDE = 8
 _STORE_FACTOR = 4
 _U8 = np.dtype(np.uint8)
-_U8_NUM = _U8.num  # detect() dispatches on the dtype number
 _U16 = np.dtype(np.uint16)
-_U64 = np.dtype(np.uint64)
 
 
 def _check_frame(frame, width, height):
@@ -202,7 +200,7 @@ class Detector:
         self._visit = np.zeros(shape, np.int32)
         self._out = np.zeros((max(_STORE_FACTOR * self.max_dots, 1024), 4), np.float64)
         # [thr, raw_thr, estimator, max_width, max_elong, read_var, gain, max_dots, vid, min_bg,
-        #  vid_limit, use_words, use_mask] (see _kernels.detect_frame / detect_select)
+        #  vid_limit, word_path, use_mask] (see _kernels.detect_frame / detect_select)
         self._params = np.zeros(13, np.float64)
         self._params[2:8] = (ESTIMATORS[estimator], self.max_width_px, self.max_elongation,
                              self.read_var, self.gain, self.max_dots)
@@ -211,12 +209,12 @@ class Detector:
         self._params[10] = 2**31 - 2 * self.width * self.height
         self._shape = (self.height, self.width)
         self._word_path = self.width % 8 == 0
+        self._params[11] = float(self._word_path)  # the word path for uint8 frames
         self._frames = 0
         self._bg_ahead = False  # refresh_background ran the estimate the next call is due for
         self.overflow = 0
         self.last_rejected = 0
         self.last_found = 0
-        self._nowords = np.zeros((1, 1), np.uint64)
         self._params[12] = float(self._use_mask)
         # the kernel writes the kept dots here (no allocation per call for them; detect
         # returns a copy or, with copy=False, a view)
@@ -270,11 +268,12 @@ class Detector:
     def _entry_point(self, key, args):
         """numba's typed entry point of ``detect_select`` for frames of dtype number ``key``.
 
-        The frame and its word view are typed read-only and unaligned: a writeable or read-only
-        (replayed) frame, aligned or not, is then one specialisation per dtype (each costs ~20 s
-        of cold numba compilation), and numba's argument type dispatch runs once per dtype.  A
-        read-only, unaligned array type only promises less: the entry point takes any array of
-        that dtype and dimension (the kernel never writes to the frame)."""
+        The frame is typed read-only and unaligned (so is the uint64 word view the kernel makes of
+        it): a writeable or read-only (replayed) frame, aligned or not, is then one
+        specialisation per dtype (each costs ~20 s of cold numba compilation), and numba's
+        argument type dispatch runs once per dtype.  A read-only, unaligned array type only
+        promises less: the entry point takes any array of that dtype and dimension (the kernel
+        never writes to the frame)."""
         k = self._k.detect_select
         if not hasattr(k, "overloads"):  # NUMBA_DISABLE_JIT
             self._entry[key] = k
@@ -282,9 +281,8 @@ class Detector:
         from numba import typeof, types
 
         tys = [typeof(a) for a in args]
-        for i in (0, 1):  # the frame and its word view
-            t = tys[i]
-            tys[i] = types.Array(t.dtype, t.ndim, t.layout, readonly=True, aligned=False)
+        t = tys[0]  # the frame
+        tys[0] = types.Array(t.dtype, t.ndim, t.layout, readonly=True, aligned=False)
         sig = tuple(tys)
         if sig not in k.overloads:
             k.compile(sig)  # or loads it from numba's cache
@@ -333,15 +331,10 @@ class Detector:
         p = self._params
         fn = self._entry.get(dt)
         if fn is None:
-            fn = self._entry_point(dt, self._args(frame, dt))
-        if dt == _U8_NUM and self._word_path:  # uint8: the word path
-            p[11] = 1.0
-            k, over, rej, n = fn(frame, frame.view(_U64), self._bg, self._mask, p, self._visit,
-                                 self._out, self._dots)
-        else:
-            p[11] = 0.0
-            k, over, rej, n = fn(frame, self._nowords, self._bg, self._mask, p, self._visit,
-                                 self._out, self._dots)
+            fn = self._entry_point(dt, self._args(frame))
+        # (a uint8 frame of a width divisible by 8 takes the word path; the kernel makes the
+        # frame's uint64 view itself)
+        k, over, rej, n = fn(frame, self._bg, self._mask, p, self._visit, self._out, self._dots)
         self.overflow = over
         self.last_rejected = rej
         self.last_found = n
@@ -349,11 +342,9 @@ class Detector:
             return self._dots[:k].copy()
         return self._dots[:k]
 
-    def _args(self, frame, dt):
-        """The kernel's arguments for a frame of dtype number ``dt`` (for its typing)."""
-        words = frame.view(_U64) if dt == _U8_NUM and self._word_path else self._nowords
-        return (frame, words, self._bg, self._mask, self._params, self._visit, self._out,
-                self._dots)
+    def _args(self, frame):
+        """The kernel's arguments for ``frame`` (for its typing)."""
+        return (frame, self._bg, self._mask, self._params, self._visit, self._out, self._dots)
 
     __call__ = detect
 
