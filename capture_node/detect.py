@@ -219,6 +219,7 @@ class Detector:
         # the kernel writes the kept dots here (no allocation per call for them; detect
         # returns a copy or, with copy=False, a view)
         self._dots = np.zeros((self.max_dots, 3), np.float32)
+        self._views = [None] * (self.max_dots + 1)  # self._dots[:k] once made
         self._auto = self._auto_bg or self._auto_thr
         self._entry = {}
         if not self._auto:
@@ -314,12 +315,10 @@ class Detector:
         dots : (N, 3) float32 ndarray
             ``[u, v, peak]`` rows, raster order of the dot pixel.
         """
-        fl = frame.flags if frame.__class__ is np.ndarray else None
-        dt = frame.dtype if fl is not None else None
-        if (fl is None or frame.shape != self._shape or not fl.c_contiguous
-                or (dt is not _U8 and dt is not _U16)):
+        if (frame.__class__ is not np.ndarray or frame.shape != self._shape
+                or ((dt := frame.dtype) is not _U8 and dt is not _U16)
+                or not frame.flags.c_contiguous):
             frame = _check_frame(frame, self.width, self.height)  # raises if it cannot do
-            fl = frame.flags
             dt = frame.dtype
         dt = dt.num
         if self._auto and self._frames % BACKGROUND_EVERY == 0:
@@ -328,19 +327,23 @@ class Detector:
                 self._set_levels()
             self._bg_ahead = False
         self._frames += 1
-        p = self._params
         fn = self._entry.get(dt)
         if fn is None:
             fn = self._entry_point(dt, self._args(frame))
         # (a uint8 frame of a width divisible by 8 takes the word path; the kernel makes the
         # frame's uint64 view itself)
-        k, over, rej, n = fn(frame, self._bg, self._mask, p, self._visit, self._out, self._dots)
+        k, over, rej, n = fn(frame, self._bg, self._mask, self._params, self._visit, self._out,
+                             self._dots)
         self.overflow = over
         self.last_rejected = rej
         self.last_found = n
+        # the view dots[:k], made once per k (a slice costs about as much as the copy)
+        v = self._views[k]
+        if v is None:
+            v = self._views[k] = self._dots[:k]
         if copy:
-            return self._dots[:k].copy()
-        return self._dots[:k]
+            return v.copy()
+        return v
 
     def _args(self, frame):
         """The kernel's arguments for ``frame`` (for its typing)."""
