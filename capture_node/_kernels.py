@@ -1111,8 +1111,13 @@ def detect_select(img, bg, mask, params, visit, out, dots):
     word path, its uint64 view made here rather than by the caller: one array less to make in
     Python and to unbox), ``params[12]`` the flag ``use_mask`` (packed with the other
     parameters: fewer arguments for numba to unbox).  Returns (N, overflow, rejected, found):
-    the dots are ``dots[:N]``; ``params[8]`` gets the last flood id used.
+    the dots are ``dots[:N]``; ``params[8]`` gets the last flood id used.  A frame that is not
+    C-contiguous (its strides: the typed entry point does not check the layout) returns N = -1
+    and touches nothing.
     """
+    H, W = img.shape
+    if img.strides[1] != img.itemsize or img.strides[0] != W * img.itemsize:
+        return -1, 0, 0, 0  # not C-contiguous (the caller's fast path does not check it)
     max_dots = int(params[7])
     use_words = params[11] != 0.0 and img.itemsize == 1
     use_mask = params[12] != 0.0

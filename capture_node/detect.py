@@ -222,6 +222,7 @@ class Detector:
         self._views = [None] * (self.max_dots + 1)  # self._dots[:k] once made
         self._auto = self._auto_bg or self._auto_thr
         self._entry = {}
+        self._fn8 = self._fn16 = None  # self._entry's uint8 and uint16 entry points
         if not self._auto:
             self._set_levels()
 
@@ -259,6 +260,7 @@ class Detector:
         self._mask, self._use_mask = _prepare_mask(mask, self.width, self.height)
         self._params[12] = float(self._use_mask)
         self._entry = {}
+        self._fn8 = self._fn16 = None
 
     def _set_levels(self):
         p = self._params
@@ -289,6 +291,10 @@ class Detector:
             k.compile(sig)  # or loads it from numba's cache
         fn = k.overloads[sig].entry_point
         self._entry[key] = fn
+        if key == _U8.num:
+            self._fn8 = fn
+        elif key == _U16.num:
+            self._fn16 = fn
         return fn
 
     def _update_background(self, frame):
@@ -315,25 +321,32 @@ class Detector:
         dots : (N, 3) float32 ndarray
             ``[u, v, peak]`` rows, raster order of the dot pixel.
         """
-        if (frame.__class__ is not np.ndarray or frame.shape != self._shape
-                or ((dt := frame.dtype) is not _U8 and dt is not _U16)
-                or not frame.flags.c_contiguous):
+        # the fast path: few Python operations (each is a cache miss or more on the cold cache
+        # of a live node between frames); the kernel checks the contiguity itself
+        dt = frame.dtype if frame.__class__ is np.ndarray else None
+        fn = self._fn8 if dt is _U8 else self._fn16 if dt is _U16 else None
+        if fn is None or frame.shape != self._shape:
             frame = _check_frame(frame, self.width, self.height)  # raises if it cannot do
-            dt = frame.dtype
-        dt = dt.num
+            fn = None
         if self._auto and self._frames % BACKGROUND_EVERY == 0:
             if not self._bg_ahead:
                 self._update_background(frame)
                 self._set_levels()
             self._bg_ahead = False
         self._frames += 1
-        fn = self._entry.get(dt)
-        if fn is None:
-            fn = self._entry_point(dt, self._args(frame))
+        if fn is None:  # (after the first background estimate: the kernel's types need it)
+            dt = frame.dtype.num
+            fn = self._entry.get(dt)
+            if fn is None:
+                fn = self._entry_point(dt, self._args(frame))
         # (a uint8 frame of a width divisible by 8 takes the word path; the kernel makes the
         # frame's uint64 view itself)
         k, over, rej, n = fn(frame, self._bg, self._mask, self._params, self._visit, self._out,
                              self._dots)
+        if k < 0:  # not C-contiguous (the kernel read nothing): a contiguous copy
+            frame = np.ascontiguousarray(frame)
+            k, over, rej, n = fn(frame, self._bg, self._mask, self._params, self._visit,
+                                 self._out, self._dots)
         self.overflow = over
         self.last_rejected = rej
         self.last_found = n
