@@ -429,40 +429,27 @@ class _FrameCache:
         Query q: the points ``pts[q]`` (U of them) as label ``cand[q]``, with partners the
         points ``kn`` (labelled: ``lab[kn]``) except those where ``excl[q]`` (None: none
         excluded).  Returns the costs (Q, U) and whether each query used mirrored
-        statistics (Q,) — what :meth:`Labeller._costs` gives per query, the same values:
-        each query's partner statistics are gathered and compacted as there
-        (:func:`~reconstruct_node._label_kernels.gather_compact`) and sorted by the same
-        stable ``np.argsort``, one call per partner count.
+        statistics (Q,) — what :meth:`Labeller._costs` gives per query, the same values
+        (:func:`~reconstruct_node._label_kernels.query_costs`: each query's partner
+        statistics gathered and compacted as there, the most rigid picked as its stable
+        ``np.argsort`` picks them).
         """
         r = self.lr.rules
         st = self.lr.state
-        pts = np.ascontiguousarray(pts, dtype=np.int64)
-        cand = np.asarray(cand, dtype=np.int64)
+        pts = np.array(pts, dtype=np.int64, order="C")  # a copy: never a read-only view
         Q, U = pts.shape
         out = np.full((Q, U), np.inf)
         bor = np.zeros(Q, bool)
         K = len(kn)
         if K == 0 or Q == 0:
             return out, bor
-        kn = np.asarray(kn, dtype=np.int64)
-        labk = lab[kn]
         if excl is None:
             excl = np.zeros((Q, K), bool)
-        S, Mu, B, cols, cnt = _lk.gather_compact(cand, MIRROR[cand], labk, MIRROR[labk],
-                                                 np.ascontiguousarray(excl), st.n, st.s1,
-                                                 st.s2, float(r.std_floor_m),
-                                                 float(r.min_samples))
-        D = self.dist
-        lo, hi = int(cnt.min()), int(cnt.max())
-        for c in ((lo,) if lo == hi else np.unique(cnt).tolist()):
-            if c == 0:
-                continue
-            rows = np.arange(Q) if lo == hi else np.flatnonzero(cnt == c)
-            # as _costs: a stable argsort of each query's compacted standard deviations (ties,
-            # common at std_floor_m, go to the lowest column on every CPU)
-            pick = np.argsort(S[rows, :c], axis=1, kind="stable")[:, :r.partners]
-            pick = np.ascontiguousarray(pick)
-            _lk.eval_costs(D, pts, kn, rows, pick, cols, S, Mu, B, out, bor)
+        _lk.query_costs(self.dist, pts, np.asarray(cand, dtype=np.int64),
+                        np.asarray(kn, dtype=np.int64), np.asarray(lab, dtype=np.int64),
+                        np.ascontiguousarray(excl),
+                        MIRROR, st.n, st.s1, st.s2, float(r.std_floor_m), float(r.min_samples),
+                        int(r.partners), out, bor)
         return out, bor
 
 
@@ -502,8 +489,10 @@ class Labeller:
         self.rules = rules or LabelRules()
         self.state = state or LabelState()
         self.start_pose = start_pose
-        self._swap_run = np.zeros(len(LR_PAIRS), int)
-        self._mirror_run = np.zeros(len(LR_PAIRS), int)  # per pair: tests in a row
+        self._swap_run = np.zeros(len(LR_PAIRS), np.int64)
+        self._mirror_run = np.zeros(len(LR_PAIRS), np.int64)  # per pair: tests in a row
+        self._ev = np.zeros((2 * len(LR_PAIRS), 5), np.int64)  # finish_step's repairs
+        self._evc = np.zeros((2 * len(LR_PAIRS), 2))
         self._mirror_of = None  # the state the runs are of (the live node may replace it)
         self._last_try = None
         self._pending = None  # (frame, {thread: label}) of a labelling with gaps to confirm
@@ -615,13 +604,19 @@ class Labeller:
                 self._last_try = t
             if not self.try_init(t, tids, xyz):
                 return np.full(P, -1)
-        lab = np.array([st.label_of.get(int(u), -1) for u in tids], dtype=np.int64)
-        fr = _FrameCache(self, xyz)
-        self._dedupe(t, tids, lab, fr)
-        self._assign_new(t, tids, lab, fr)
-        if t % r.swap_every == 0:
-            self._swaps(t, tids, lab, fr)
-        self._accumulate(lab, fr)
+        get = st.label_of.get
+        labs = [get(u, -1) for u in tids.tolist()]
+        lab = np.array(labs, dtype=np.int64)
+        known = [L for L in labs if L >= 0]
+        # duplicates and new threads are the rare frames: the usual one goes straight to
+        # the swap tests and the statistics (one kernel)
+        dup = len(set(known)) != len(known)
+        if dup or len(known) < P:
+            fr = _FrameCache(self, xyz)
+            if dup:
+                self._dedupe(t, tids, lab, fr)
+            self._assign_new(t, tids, lab, fr)
+        self._finish(t, tids, lab, xyz)
         return lab
 
     def _dedupe(self, t: int, tids: np.ndarray, lab: np.ndarray, fr: "_FrameCache") -> None:
@@ -725,6 +720,10 @@ class Labeller:
         already in ``lab``)."""
         r = self.rules
         st = self.state
+        newly = [p for p in newly if int(lab[p]) in _FOOT
+                 and st.n[int(lab[p]), int(lab[p])] < r.min_samples]
+        if not newly:  # the usual case: the geometry below is not needed
+            return set()
         pos = np.full(M, -1)
         ok = lab >= 0
         pos[lab[ok]] = np.flatnonzero(ok)
@@ -759,135 +758,54 @@ class Labeller:
                 bad.add(int(p))
         return bad
 
-    def _swaps(self, t: int, tids: np.ndarray, lab: np.ndarray, fr: "_FrameCache") -> None:
-        """Left/right swaps: each L/R pair present against its swap (all pairs at once); with
-        ``mirror_relabel``, each pair with one label present against the free mirror label
-        (:meth:`_mirror_test`), in the same batch of cost queries."""
-        r = self.rules
-        st = self.state
-        pos = np.full(M, -1)
-        ok = lab >= 0
-        pos[lab[ok]] = np.flatnonzero(ok)
-        mq = self._mirror_queries(pos) if r.mirror_relabel else None
-        mc = None  # the mirror queries' costs, valid while no swap was repaired
-        k0 = 0
-        while k0 < len(LR_PAIRS):
-            ks = [k for k in range(k0, len(LR_PAIRS))
-                  if pos[LR_PAIRS[k][0]] >= 0 and pos[LR_PAIRS[k][1]] >= 0]
-            for k in range(k0, len(LR_PAIRS)):
-                if k not in ks:
-                    self._swap_run[k] = 0
-            if not ks:
-                break
-            ab = _LR[ks]  # (n, 2) labels
-            pp = pos[ab]  # (n, 2) points
-            kn = np.flatnonzero(lab >= 0)
-            excl = (kn[None] == pp[:, :1]) | (kn[None] == pp[:, 1:])  # (n, K)
-            # queries 2i (label a) and 2i+1 (label b) of pair i, each over the pair's 2 points
-            pts, cand, ex = np.repeat(pp, 2, axis=0), ab.reshape(-1), np.repeat(excl, 2, axis=0)
-            if mq is not None and k0 == 0:  # the mirror queries ride along (point twice)
-                mp, mcand, mex = self._mirror_batch(mq, kn)
-                pts = np.concatenate([pts, np.repeat(mp, 2)[:, None].repeat(2, axis=1)])
-                cand = np.concatenate([cand, mcand])
-                ex = np.concatenate([ex, mex])
-            c, _ = fr.costs(pts, cand, kn, ex, lab)
-            if mq is not None and k0 == 0:
-                mc = c[2 * len(ks):, 0].reshape(-1, 2)
-            c = c[:2 * len(ks)].reshape(len(ks), 2, 2)  # [pair, label a|b, point a|b]
-            cur = c[:, 0, 0] + c[:, 1, 1]
-            swp = c[:, 1, 0] + c[:, 0, 1]
-            k0 = len(LR_PAIRS)
-            for i, k in enumerate(ks):
-                if np.isfinite(cur[i]) and swp[i] * r.swap_factor < cur[i]:
-                    self._swap_run[k] += 1
-                else:
-                    self._swap_run[k] = 0
-                if self._swap_run[k] >= r.swap_frames:
-                    a, b = (int(v) for v in ab[i])
-                    pa, pb = (int(v) for v in pp[i])
-                    ua, ub = int(tids[pa]), int(tids[pb])
-                    st.label_of[ua], st.label_of[ub] = b, a
-                    lab[pa], lab[pb] = b, a
-                    self._swap_run[k] = 0
-                    st.events.append({"frame": int(t), "event": "swap",
-                                      "labels": [MARKERS[a], MARKERS[b]]})
-                    # the later pairs (and the mirror tests) are tested against the repaired
-                    # labels
-                    k0 = k + 1
-                    mc = None
-                    break
-        if mq is not None and len(mq[0]):
-            if mc is None:
-                mp, mcand, mex = self._mirror_batch(mq, np.flatnonzero(lab >= 0))
-                mc = fr.costs(mp[:, None].repeat(2, axis=0), mcand,
-                              np.flatnonzero(lab >= 0), mex, lab)[0][:, 0].reshape(-1, 2)
-            self._mirror_test(t, tids, lab, mq, mc)
+    def _finish(self, t: int, tids: np.ndarray, lab: np.ndarray, xyz: np.ndarray) -> None:
+        """Left/right swaps (every ``swap_every`` frames), then the frame's distance
+        statistics: :func:`~reconstruct_node._label_kernels.finish_step`, one call.
 
-    def _mirror_queries(self, pos: np.ndarray):
-        """The L/R pairs with one label present whose mirror label is established:
-        (pairs, present labels, mirror labels, points)."""
-        r = self.rules
-        st = self.state
-        if self._mirror_of is not st:
-            self._mirror_run[:] = 0
-            self._mirror_of = st
-        one = (pos[_LR[:, 0]] >= 0) != (pos[_LR[:, 1]] >= 0)
-        self._mirror_run[~one] = 0
-        ks, xs, ys = [], [], []
-        for k in np.flatnonzero(one).tolist():
-            a, b = LR_PAIRS[k]
-            x, y = (a, b) if pos[a] >= 0 else (b, a)
-            if st.n[y, y] < r.min_samples:
-                self._mirror_run[k] = 0
-                continue
-            ks.append(k)
-            xs.append(x)
-            ys.append(y)
-        return ks, xs, ys, pos[np.array(xs, dtype=np.int64)]
-
-    @staticmethod
-    def _mirror_batch(mq, kn):
-        """Cost queries of the mirror tests: point i as its label (2i), as the mirror (2i+1);
-        the point itself is no partner."""
-        ks, xs, ys, p = mq
-        cand = np.column_stack([xs, ys]).reshape(-1) if ks else np.zeros(0, np.int64)
-        excl = np.repeat(kn[None] == p[:, None], 2, axis=0)
-        return p, cand.astype(np.int64), excl
-
-    def _mirror_test(self, t: int, tids: np.ndarray, lab: np.ndarray, mq, mc) -> None:
-        """L/R pairs with one label present: its thread against the free mirror label.
-
-        The swap test needs both labels present; a thread labelled with the wrong side
-        while its true label is free (that marker's own thread occluded or ended) would
-        keep it.  Here its cost as its label (``mc[i, 0]``) is compared with its cost as
-        the mirror label (``mc[i, 1]``; partners: the other labelled points), if that
-        label is established (labelled in ``min_samples`` frames: its own statistics
-        say where it belongs).
+        Swap test: each L/R pair present against its swap, in order, the later pairs
+        against the repaired labels.  With ``mirror_relabel``, each pair with one label
+        present against the free mirror label (:meth:`_apply_repairs`: a thread that took
+        the wrong side while the other side's marker is hidden).
         """
         r = self.rules
         st = self.state
-        ks, xs, ys, p = mq
-        for i, k in enumerate(ks):
-            cur, alt = mc[i]
-            if np.isfinite(cur) and alt < r.max_cost and alt * r.swap_factor < cur:
-                self._mirror_run[k] += 1
-            else:
-                self._mirror_run[k] = 0
-            if self._mirror_run[k] >= r.swap_frames:
-                u = int(tids[p[i]])
-                st.label_of[u] = ys[i]
-                lab[p[i]] = ys[i]
-                self._mirror_run[k] = 0
-                st.events.append({"frame": int(t), "event": "mirror", "thread": u,
-                                  "labels": [MARKERS[xs[i]], MARKERS[ys[i]]],
-                                  "cost": float(cur), "mirror_cost": float(alt)})
+        swaps = t % r.swap_every == 0
+        mirror = swaps and r.mirror_relabel
+        if mirror and self._mirror_of is not st:  # the live node may replace the state
+            self._mirror_run[:] = 0
+            self._mirror_of = st
+        ev, evc = self._ev, self._evc
+        nev = _lk.finish_step(np.ascontiguousarray(xyz, dtype=float), lab, swaps, mirror, _LR,
+                              MIRROR, st.n, st.s1, st.s2, float(r.std_floor_m),
+                              float(r.min_samples), int(r.partners), float(r.swap_factor),
+                              int(r.swap_frames), float(r.max_cost), self._swap_run,
+                              self._mirror_run, ev, evc)
+        if nev:
+            self._apply_repairs(t, tids, ev[:nev].tolist(), evc[:nev].tolist())
 
-    def _accumulate(self, lab: np.ndarray, fr: "_FrameCache") -> None:
-        """The distance statistics of the frame's labelled points."""
-        ok = np.flatnonzero(lab >= 0)
-        if len(ok) >= 2:
-            st = self.state
-            _lk.accumulate(st.n, st.s1, st.s2, lab[ok], ok, fr.dist)
+    def _apply_repairs(self, t: int, tids: np.ndarray, ev: list, evc: list) -> None:
+        """The threads' labels and the events of the swaps and mirror relabels that
+        :func:`~reconstruct_node._label_kernels.finish_step` repaired in ``lab``.
+
+        Mirror test: the swap test needs both labels present; a thread labelled with the
+        wrong side while its true label is free (that marker's own thread occluded or
+        ended) would keep it.  Its cost as its label is compared with its cost as the
+        mirror label (partners: the other labelled points), if that label is established
+        (labelled in ``min_samples`` frames: its own statistics say where it belongs).
+        """
+        st = self.state
+        for (code, k, p, q, y), (cur, alt) in zip(ev, evc):
+            if code == _lk.EV_SWAP:
+                a, b = LR_PAIRS[k]
+                st.label_of[int(tids[p])], st.label_of[int(tids[q])] = b, a
+                st.events.append({"frame": int(t), "event": "swap",
+                                  "labels": [MARKERS[a], MARKERS[b]]})
+            else:
+                u = int(tids[p])
+                st.label_of[u] = y
+                st.events.append({"frame": int(t), "event": "mirror", "thread": u,
+                                  "labels": [MARKERS[q], MARKERS[y]],
+                                  "cost": float(cur), "mirror_cost": float(alt)})
 
 
 @dataclass

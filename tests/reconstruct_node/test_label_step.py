@@ -42,7 +42,6 @@ def test_pair_dist_and_accumulate_match_numpy():
     for P in (0, 1, 2, 5, 18, 20):
         xyz = rng.normal(0, 1, (P, 3))
         assert np.array_equal(lk.pair_dist(xyz), lk.pair_dist_ref(xyz))
-    a = [np.zeros((M, M)) for _ in range(3)]
     b = [np.zeros((M, M)) for _ in range(3)]
     st = LabelState()  # the original statistics update, from the points
     for _ in range(20):
@@ -51,47 +50,51 @@ def test_pair_dist_and_accumulate_match_numpy():
         K = int(rng.integers(2, min(P, M) + 1))
         idx = np.sort(rng.choice(P, K, replace=False)).astype(np.int64)
         lab = rng.choice(M, K, replace=False).astype(np.int64)
-        D = lk.pair_dist(xyz)
-        lk.accumulate(*a, lab, idx, D)
-        lk.accumulate_ref(*b, lab, idx, D)
+        lk.accumulate_ref(*b, lab, idx, lk.pair_dist(xyz))
         st.add(lab, xyz[idx])
-    for x, y, z in zip(a, b, (st.n, st.s1, st.s2)):
-        assert np.array_equal(x, y) and np.array_equal(x, z)
-    assert a[0].sum() > 0
+    for x, z in zip(b, (st.n, st.s1, st.s2)):
+        assert np.array_equal(x, z)
+    assert b[0].sum() > 0
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_gather_and_eval_kernels_match_numpy(seed):
+def test_query_costs_kernel_matches_numpy(seed):
+    """query_costs == query_costs_ref (gather, stable pick, mean z²), element for element."""
     rng = np.random.default_rng(seed)
-    st, walk = _random_state(rng)
-    for _ in range(10):
-        K = int(rng.integers(1, M))
-        labk = rng.choice(M, K, replace=False).astype(np.int64)
-        Q = int(rng.integers(1, 8))
-        cand = rng.choice(M, Q).astype(np.int64)
-        excl = rng.random((Q, K)) < 0.2
-        args = (cand, MIRROR[cand], labk, MIRROR[labk], excl, st.n, st.s1, st.s2, 0.01, 10.0)
-        got = lk.gather_compact(*args)
-        ref = lk.gather_compact_ref(*args)
-        assert np.array_equal(got[4], ref[4])
-        for g, r_ in zip(got[:4], ref[:4]):
-            for q in range(Q):  # the used part of every row
-                assert np.array_equal(g[q, :got[4][q]], r_[q, :got[4][q]])
-        S, Mu, B, cols, cnt = got
+    st, walk = _random_state(rng, floor_ties=seed % 2 == 0)
+    picked_ties = 0
+    for _ in range(20):
+        K = int(rng.integers(0, M))
         P = K + 3
         D = lk.pair_dist(rng.normal(0, 1, (P, 3)))
         kn = np.sort(rng.choice(P, K, replace=False)).astype(np.int64)
-        pts = rng.integers(0, P, (Q, 2)).astype(np.int64)
-        for c in np.unique(cnt):
-            if c == 0:
-                continue
-            rows = np.flatnonzero(cnt == c)
-            pick = np.ascontiguousarray(np.argsort(S[rows, :c], axis=1, kind="stable")[:, :6])
-            o1, b1 = np.full((Q, 2), np.inf), np.zeros(Q, bool)
-            o2, b2 = o1.copy(), b1.copy()
-            lk.eval_costs(D, pts, kn, rows, pick, cols, S, Mu, B, o1, b1)
-            lk.eval_costs_ref(D, pts, kn, rows, pick, cols, S, Mu, B, o2, b2)
-            assert np.array_equal(o1, o2) and np.array_equal(b1, b2)
+        lab = np.full(P, -1, np.int64)
+        lab[kn] = rng.choice(M, K, replace=False)
+        Q = int(rng.integers(1, 8))
+        U = int(rng.integers(1, 4))
+        cand = rng.choice(M, Q).astype(np.int64)
+        excl = rng.random((Q, K)) < 0.2
+        pts = rng.integers(0, P, (Q, U)).astype(np.int64)
+        o1, b1 = np.full((Q, U), np.inf), np.zeros(Q, bool)
+        o2, b2 = o1.copy(), b1.copy()
+        args = (D, pts, cand, kn, lab, excl, MIRROR, st.n, st.s1, st.s2, 0.01, 10.0, 6)
+        lk.query_costs(*args, o1, b1)
+        if K:
+            lk.query_costs_ref(*args, o2, b2)
+        assert np.array_equal(o1, o2) and np.array_equal(b1, b2)
+        picked_ties += int(np.isfinite(o1).any())
+    assert picked_ties > 5
+
+
+def test_pick_is_a_stable_argsort():
+    rng = np.random.default_rng(1)
+    order = np.zeros(20, np.int64)
+    for _ in range(200):
+        c = int(rng.integers(0, 20))
+        S = np.round(rng.random(20), 1)  # many ties
+        npk = lk._pick(S, c, 6, order)
+        want = np.argsort(S[:c], kind="stable")[:6]
+        assert npk == len(want) and np.array_equal(order[:npk], want)
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -311,3 +314,89 @@ def test_mirror_test_leaves_right_labels_alone(seed):
             (L in out) != (m in out) for L, m in LR_PAIRS))
     assert given > 2000 and wrong == 0 and tested > 30
     assert not [e for e in on.state.events if e["event"] == "mirror"]
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_finish_step_kernel_matches_numpy(seed):
+    """finish_step == finish_step_ref (swap tests, mirror tests, statistics): labels, runs,
+    repairs, costs and statistics identical, with runs one test short of a repair."""
+    rng = np.random.default_rng(seed)
+    st, walk = _random_state(rng, floor_ties=seed % 2 == 0)
+    r = LabelRules()
+    kinds = set()
+    for it in range(80):
+        P = int(rng.integers(0, M + 3))
+        perm = rng.permutation(M)[:min(P, M)]
+        xyz = walk[int(rng.integers(len(walk)))][perm]
+        if P > M:
+            xyz = np.concatenate([xyz, rng.normal(0, 0.5, (P - M, 3))])
+        xyz = np.ascontiguousarray(xyz + rng.normal(0, 0.003, xyz.shape))
+        truth = np.full(P, -1, np.int64)
+        truth[:len(perm)] = perm
+        lab = truth.copy()
+        lab[rng.random(P) < 0.15] = -1
+        for a, b in LR_PAIRS:  # wrong sides: swapped pairs, a label given its mirror
+            ia, ib = np.flatnonzero(lab == a), np.flatnonzero(lab == b)
+            u = rng.random()
+            if len(ia) and len(ib) and u < 0.3:
+                lab[ia], lab[ib] = b, a
+            elif len(ia) and u > 0.7:  # a's point labelled b, b's point unlabelled
+                lab[ib] = -1
+                lab[ia] = b
+        runs = [rng.integers(r.swap_frames - 1 if it % 2 else 0, r.swap_frames,
+                             len(LR_PAIRS)).astype(np.int64) for _ in "ab"]
+        do_swaps, mirror = bool(it % 5), bool(it % 3)
+        got, want = [], []
+        for fn, res in ((lk.finish_step, got), (lk.finish_step_ref, want)):
+            l_, sr, mr = lab.copy(), runs[0].copy(), runs[1].copy()
+            n, s1, s2 = st.n.copy(), st.s1.copy(), st.s2.copy()
+            ev, evc = np.zeros((16, 5), np.int64), np.zeros((16, 2))
+            nev = fn(xyz, l_, do_swaps, mirror, np.array(LR_PAIRS, np.int64), MIRROR, n, s1,
+                     s2, 0.01, 10.0, 6, r.swap_factor, r.swap_frames, r.max_cost, sr, mr, ev,
+                     evc)
+            res += [nev, l_, sr, mr, n, s1, s2, ev[:nev], evc[:nev]]
+        for x, y in zip(got, want):
+            assert np.array_equal(x, y), it
+        kinds |= set(got[7][:, 0].tolist())
+        assert got[4].sum() > st.n.sum() or (lab >= 0).sum() < 2
+    assert kinds == {lk.EV_SWAP, lk.EV_MIRROR}
+
+
+class _NumpyLabeller(Labeller):
+    """Labeller.step with the numpy references of its kernels (the step as it was)."""
+
+    def _finish(self, t, tids, lab, xyz):
+        saved = lk.finish_step
+        lk.finish_step = lk.finish_step_ref
+        try:
+            super()._finish(t, tids, lab, xyz)
+        finally:
+            lk.finish_step = saved
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_step_identical_with_the_numpy_kernels(seed):
+    """The whole step (mirror tests on) against the same step on the numpy references, on
+    dropouts, new threads, extra points and forced swaps, wrong sides and duplicates."""
+    a, b = Labeller(LabelRules()), _NumpyLabeller(LabelRules())
+    rng = np.random.default_rng(200 + seed)
+    for t, (tids, xyz, _) in enumerate(_scenario(seed, T=240)):
+        if a.state.initialized and t % 13 == 0:
+            inv = {v: u for u, v in a.state.label_of.items()}
+            present = [int(u) for u in tids if int(u) in a.state.label_of]
+            x, y = LR_PAIRS[int(rng.integers(len(LR_PAIRS)))]
+            for s in (a.state, b.state):
+                if t % 39 == 0 and len(present) >= 2:
+                    s.label_of[present[0]] = s.label_of[present[1]]
+                elif x in inv and y in inv:
+                    s.label_of[inv[x]], s.label_of[inv[y]] = y, x
+                elif x in inv:
+                    s.label_of[inv[x]] = y
+        assert np.array_equal(a.step(t, tids, xyz), b.step(t, tids, xyz)), t
+    assert a.state.events == b.state.events and a.state.label_of == b.state.label_of
+    assert np.array_equal(a._swap_run, b._swap_run)
+    assert np.array_equal(a._mirror_run, b._mirror_run)
+    for x, y in ((a.state.n, b.state.n), (a.state.s1, b.state.s1), (a.state.s2, b.state.s2)):
+        assert np.array_equal(x, y)
+    kinds = {e["event"] for e in a.state.events}
+    assert {"label", "swap", "duplicate"} <= kinds, kinds
