@@ -276,20 +276,20 @@ class Detector:
         specialisation per dtype (each costs ~20 s of cold numba compilation), and numba's
         argument type dispatch runs once per dtype.  A read-only, unaligned array type only
         promises less: the entry point takes any array of that dtype and dimension (the kernel
-        never writes to the frame)."""
+        never writes to the frame), of any layout too (the kernel checks the contiguity)."""
         k = self._k.detect_select
         if not hasattr(k, "overloads"):  # NUMBA_DISABLE_JIT
-            self._entry[key] = k
-            return k
-        from numba import typeof, types
+            fn = k
+        else:
+            from numba import typeof, types
 
-        tys = [typeof(a) for a in args]
-        t = tys[0]  # the frame
-        tys[0] = types.Array(t.dtype, t.ndim, t.layout, readonly=True, aligned=False)
-        sig = tuple(tys)
-        if sig not in k.overloads:
-            k.compile(sig)  # or loads it from numba's cache
-        fn = k.overloads[sig].entry_point
+            tys = [typeof(a) for a in args]
+            t = tys[0]  # the frame
+            tys[0] = types.Array(t.dtype, t.ndim, t.layout, readonly=True, aligned=False)
+            sig = tuple(tys)
+            if sig not in k.overloads:
+                k.compile(sig)  # or loads it from numba's cache
+            fn = k.overloads[sig].entry_point
         self._entry[key] = fn
         if key == _U8.num:
             self._fn8 = fn

@@ -301,3 +301,27 @@ def test_detect_copy_false_returns_a_view_of_the_detectors_buffer():
     c = d.detect(a)  # the default is a copy of its own
     assert not np.shares_memory(c, d._dots)
     np.testing.assert_array_equal(c, ref_a)
+
+
+def test_kernel_leaves_a_non_contiguous_frame_untouched():
+    """The typed entry point does not check the layout: the kernel checks the strides and
+    returns N = -1 for a frame that is not C-contiguous, without writing anything; detect()
+    then passes a contiguous copy (same dots as the contiguous frame)."""
+    rng = np.random.default_rng(9)
+    H, W = 60, 80
+    d = Detector(W, H, threshold=20.0, background=8.0)
+    for dtype in (np.uint8, np.uint16):
+        img = _random_frame(rng, (H, W), 6, dtype, plateaus=False)
+        want = d.detect(img)
+        assert len(want) >= 4
+        wide = np.zeros((H, 2 * W), dtype)
+        wide[:, ::2] = img
+        nc = wide[:, ::2]
+        fn = d._fn8 if dtype == np.uint8 else d._fn16
+        args = d._args(img)[1:]
+        before = [a.copy() for a in args]
+        k, over, rej, n = fn(nc, *args)
+        assert (k, over, rej, n) == (-1, 0, 0, 0)
+        for a, b in zip(args, before):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(d.detect(nc), want)
