@@ -20,15 +20,21 @@ import os
 import time
 from dataclasses import dataclass
 
+import msgpack
 import numpy as np
 
 from common.conventions import MARKERS
-from common.messages import MAX_MARKERS, MAX_STR, encode, topic
+from common.messages import MAX_MARKERS, MAX_STR, SCHEMA_VERSION, encode, topic
 
+from . import _live_kernels as lk
+from ._kernels import _undistort_rays
 from .correspond import Grouper, MatchRules, SegmentTable
 from .label import Labeller, LabelRules, LabelState
 from .offline import rays_of, shift_to_studio_time
 from .segments import SegmentRules, SegmentTracker
+
+_F4, _F8, _I8 = np.dtype(np.float32), np.dtype(np.float64), np.dtype(np.int64)
+_M = len(MARKERS)
 
 
 #: live (async_init): frames in a row with fewer than half of >= 9 points labelled before the
@@ -71,8 +77,16 @@ class FrameAssembler:
         self.arrival_ns: dict[int, tuple] = {}  # released frame -> (first, last arrival, busy,
         #                                           release) ns, latency breakdown
         self.newest: dict[str, int] = {}  # camera -> newest studio index it delivered
-        self.offset_frames = np.zeros(len(self.cam_ids))  # running mean, timestamp mode
-        self._n_off = np.zeros(len(self.cam_ids))
+        # running mean of each camera's offset from the grid (frames), timestamp mode: Python
+        # floats (numpy's per-element updates cost more than the arithmetic), offset_frames
+        # the array
+        self.offsets: list[float] = [0.0] * len(self.cam_ids)
+        self._n_off = [0.0] * len(self.cam_ids)
+
+    @property
+    def offset_frames(self) -> np.ndarray:
+        """Each camera's mean offset from the studio grid (C,), frames (timestamp mode)."""
+        return np.array(self.offsets)
 
     def studio_index(self, msg: dict) -> int:
         if (self.sync == "trigger" or (self.sync == "auto" and msg["trigger"] >= 0)) \
@@ -86,8 +100,9 @@ class FrameAssembler:
         if abs(off) > self.tol_ns:
             self.counters["off_grid"] += 1
         i = self.index[msg["cam"]]
-        self._n_off[i] += 1
-        self.offset_frames[i] += (off / self.period_ns - self.offset_frames[i]) / self._n_off[i]
+        n = self._n_off[i] = self._n_off[i] + 1.0
+        o = self.offsets
+        o[i] += (off / self.period_ns - o[i]) / n
         return k
 
     def add(self, msg: dict, now_ns: int, busy_ns: int = 0) -> None:
@@ -229,6 +244,12 @@ class LiveReconstructor:
         self._poor = 0  # frames in a row with most points unlabelled (async_init recovery)
         self._ahead: dict[int, tuple] = {}  # camera index -> (uv, sids, xy, d), prepare()
         self._ahead_frame: int | None = None
+        # each camera's undistortion arguments, taken once like the grouper's projections
+        # (rays_of's own: its kernel's, float64 and contiguous)
+        self._ray_args = [(float(c.fx), float(c.fy), float(c.cx), float(c.cy),
+                           np.ascontiguousarray(np.asarray(c.dist, float)),
+                           np.ascontiguousarray(c.R, dtype=np.float64)) for c in self.cameras]
+        lk.warm_up()
         if async_init:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
@@ -328,9 +349,18 @@ class LiveReconstructor:
 
     def _camera_part(self, c: int, uv, t: int):
         """The 2-D part of a step for camera c: its segments, rays, and the table rows."""
-        uv = np.zeros((0, 2)) if uv is None else np.asarray(uv, float).reshape(len(uv), -1)[:, :2]
-        s = self.trackers[c].step(uv)
-        xy, d = rays_of(self.cameras[c], uv)
+        if (type(uv) is np.ndarray and uv.ndim == 2 and uv.shape[1] >= 2
+                and (uv.dtype == _F4 or uv.dtype == _F8) and uv.flags.c_contiguous):
+            # the message's dots (or any float array): pixel pairs and their finiteness in one
+            # kernel, the tracker and undistortion kernels without their wrappers' conversions
+            # (the same arrays and the same arguments as the generic path below)
+            uv2, finite = lk.uv_pairs(uv)
+            s = self.trackers[c].step_pairs(uv2, finite)
+            xy, d = _undistort_rays(uv2, *self._ray_args[c], 5)
+        else:
+            uv = np.zeros((0, 2)) if uv is None else np.asarray(uv, float).reshape(len(uv), -1)[:, :2]
+            s = self.trackers[c].step(uv)
+            xy, d = rays_of(self.cameras[c], uv)
         self.table.add(t, c, s, xy, d)
         return s, xy, d
 
@@ -405,18 +435,43 @@ class LiveReconstructor:
         lab = self.labeller.step(t, fr.tids, fr.xyz_m)
         if self._pool is not None:
             self._watch_labels(t, lab)
-        M = len(MARKERS)
-        xyz = np.full((M, 3), np.nan)
-        res = np.full(M, np.nan)
-        sup = np.zeros(M, np.int64)
-        ok = lab >= 0
-        xyz[lab[ok]] = fr.xyz_m[ok]
-        res[lab[ok]] = fr.residual_m[ok]
-        sup[lab[ok]] = fr.support[ok]
+        placed = None
+        P = len(lab)
+        X, R, S = fr.xyz_m, fr.residual_m, fr.support
+        if (type(lab) is np.ndarray and lab.dtype == _I8 and X.dtype == _F8 and R.dtype == _F8
+                and S.dtype == _I8 and X.shape == (P, 3) and R.shape == (P,) and S.shape == (P,)
+                and lab.flags.c_contiguous and X.flags.c_contiguous and R.flags.c_contiguous
+                and S.flags.c_contiguous):
+            placed = lk.place_labels(lab, X, R, S, _M)  # one kernel, not a dozen numpy calls
+        if placed is None or not placed[4]:  # other types, or a label out of range (raises)
+            placed = lk.place_labels_ref(lab, X, R, S, _M)
+        xyz, res, sup, unl, _ = placed
         if t % 120 == 0 and t > self.keep_frames:
             self.grouper.forget_before(t - self.keep_frames)
-        return LiveFrame(frame, xyz, res, sup, fr.xyz_m[~ok].reshape(-1, 3), t_ns,
+        return LiveFrame(frame, xyz, res, sup, unl, t_ns,
                          sum(1 for c in self.ids if c in uv_by_cam))
+
+
+def _packed_parts() -> dict:
+    """The constant msgpack bytes of a ``markers`` map as :func:`~common.messages.encode`
+    packs it (keys in :func:`~common.messages.build` order: the common keys, then the
+    fields as :func:`markers_payload` passes them), between the values that change."""
+    pk = msgpack.Packer(use_bin_type=True).pack
+    M = len(MARKERS)
+
+    def arr(key, dtype, shape=None):  # up to the data bytes (or the shape when it varies)
+        head = pk(key) + b"\x83" + pk("dtype") + pk(dtype) + pk("shape")
+        return head + (pk(list(shape)) + pk("data") if shape is not None else b"")
+
+    return {"head": b"\x8c" + pk("v") + pk(SCHEMA_VERSION) + pk("kind") + pk("markers")
+            + pk("src"), "seq": pk("seq"), "t_ns": pk("t_ns"), "frame": pk("frame"),
+            "labels": pk("labels") + pk(list(MARKERS)), "xyz": arr("xyz_m", "<f4", (M, 3)),
+            "res": arr("residual_m", "<f4", (M,)), "sup": arr("support", "<u2", (M,)),
+            "unl": arr("unlabeled_m", "<f4"), "data": pk("data"), "lat": pk("latency_ns"),
+            "pack": pk}
+
+
+_PARTS = _packed_parts()
 
 
 def markers_payload(fr: LiveFrame, src: str, seq: int, now_ns: int | None = None) -> bytes:
@@ -425,17 +480,39 @@ def markers_payload(fr: LiveFrame, src: str, seq: int, now_ns: int | None = None
     The node builds every field itself, so the generic validation (~0.1 ms a frame, most of
     the encode) is replaced by the checks its construction leaves open — the shapes and the
     finite unlabelled points; anything off goes through the validated :func:`encode`, which
-    raises the usual :class:`~common.messages.MessageError`.
+    raises the usual :class:`~common.messages.MessageError`.  The usual frame (float64 and
+    int64 arrays of the right shapes) takes one kernel for the wire dtypes and msgpack's
+    packer for the values between the constant parts of the map: the same bytes as
+    :func:`encode` (tested).
     """
     now = time.time_ns() if now_ns is None else now_ns
     M = len(MARKERS)
-    xyz = fr.xyz_m.astype("<f4")
-    res = fr.residual_m.astype("<f4")
-    sup = np.clip(fr.support, 0, 65535).astype("<u2")
-    unl = fr.unlabeled_m.astype("<f4")
-    fields = dict(frame=int(fr.frame), labels=list(MARKERS), xyz_m=xyz, residual_m=res,
-                  support=sup, unlabeled_m=unl, latency_ns=int(now - fr.t_ns))
+    X, R, S, U = fr.xyz_m, fr.residual_m, fr.support, fr.unlabeled_m
     t_ns = int(fr.t_ns)
+    frame = int(fr.frame)
+    lat = int(now - fr.t_ns)
+    if (type(X) is np.ndarray and type(R) is np.ndarray and type(S) is np.ndarray
+            and type(U) is np.ndarray and X.dtype == _F8 and R.dtype == _F8 and S.dtype == _I8
+            and U.dtype == _F8 and X.shape == (M, 3) and R.shape == (M,) and S.shape == (M,)
+            and U.ndim == 2 and U.shape[1] == 3 and len(U) <= MAX_MARKERS
+            and X.flags.c_contiguous and R.flags.c_contiguous and S.flags.c_contiguous
+            and U.flags.c_contiguous and 0 <= t_ns < 2**63 and -(2**63) <= frame < 2**63
+            and -(2**63) <= lat < 2**63 and type(src) is str and len(src) <= MAX_STR
+            and type(seq) is int and 0 <= seq <= 2**64 - 1):
+        x4, r4, s2, u4, finite = lk.markers_arrays(X, R, S, U)
+        if finite:
+            P = _PARTS
+            pk = P["pack"]
+            return b"".join((P["head"], pk(src), P["seq"], pk(seq), P["t_ns"], pk(t_ns),
+                             P["frame"], pk(frame), P["labels"], P["xyz"], pk(x4.tobytes()),
+                             P["res"], pk(r4.tobytes()), P["sup"], pk(s2.tobytes()), P["unl"],
+                             pk([len(u4), 3]), P["data"], pk(u4.tobytes()), P["lat"], pk(lat)))
+    xyz = X.astype("<f4")
+    res = R.astype("<f4")
+    sup = np.clip(S, 0, 65535).astype("<u2")
+    unl = U.astype("<f4")
+    fields = dict(frame=frame, labels=list(MARKERS), xyz_m=xyz, residual_m=res,
+                  support=sup, unlabeled_m=unl, latency_ns=lat)
     ok = (xyz.shape == (M, 3) and res.shape == (M,) and sup.shape == (M,) and unl.ndim == 2
           and unl.shape[1] == 3 and len(unl) <= MAX_MARKERS and 0 <= t_ns < 2**63
           and -(2**63) <= fields["frame"] < 2**63 and -(2**63) <= fields["latency_ns"] < 2**63

@@ -133,7 +133,23 @@ class SegmentTracker:
         self.sid = np.zeros(0, dtype=np.int64)
         self.hist = np.zeros((0, 3, 2))  # last three positions, newest first
         self.n = np.zeros(0, dtype=np.int64)  # dots so far (capped at 3)
-        self.ended: list[int] = []  # segments that ended at the last step
+        self._ended: list | tuple = []  # the ended property: a list, or (sids, mask) unread
+        self._finite_hist = None  # the hist array known finite (the kernel's own output)
+        self._rules_of = None  # the rules whose kernel arguments _rule_args holds
+        self._rule_args = ()
+
+    @property
+    def ended(self) -> list[int]:
+        """Segments that ended at the last step (built when read: nothing in the frame loop
+        reads it)."""
+        e = self._ended
+        if type(e) is tuple:
+            e = self._ended = e[0][e[1]].tolist()
+        return e
+
+    @ended.setter
+    def ended(self, value: list[int]) -> None:
+        self._ended = value
 
     def predict(self) -> tuple[np.ndarray, np.ndarray]:
         """Predicted positions (S, 2) and whether a velocity was used (S,)."""
@@ -149,17 +165,28 @@ class SegmentTracker:
     def step(self, uv_px: np.ndarray) -> np.ndarray:
         """Segment ids (N,) of this frame's dots ``uv_px (N, 2)``."""
         uv = np.ascontiguousarray(np.asarray(uv_px, float).reshape(-1, 2))
-        if len(uv) and len(self.sid) and np.isfinite(uv).all() \
-                and np.isfinite(self.hist).all():
+        return self.step_pairs(uv, bool(np.isfinite(uv).all()))
+
+    def step_pairs(self, uv: np.ndarray, finite: bool) -> np.ndarray:
+        """:meth:`step` of dots already as a contiguous float64 ``(N, 2)`` array, ``finite``:
+        whether all of it is (the live node's path, :func:`~reconstruct_node._live_kernels.
+        uv_pairs` gives both)."""
+        if finite and len(uv) and len(self.sid) and (
+                self.hist is self._finite_hist or np.isfinite(self.hist).all()):
             # the whole step in one numba kernel (numpy's per-call overhead on these small
             # arrays was most of the tracking cost); step_ref stays the reference
             r = self.rules
-            out, ended, hist, n, used = track_step_nb(
-                self.sid, self.hist, self.n, uv, self._ids[0], bool(r.accel), r.near_px,
-                r.near_pos_px, r.second_px, r.second_pos_px, bool(r.slow))
-            self.ended = self.sid[ended].tolist()
-            self._ids[0] += int(used)
+            if r is not self._rules_of:
+                self._rule_args = (bool(r.accel), float(r.near_px), float(r.near_pos_px),
+                                   float(r.second_px), float(r.second_pos_px), bool(r.slow))
+                self._rules_of = r
+            out, ended, hist, n, used = track_step_nb(self.sid, self.hist, self.n, uv,
+                                                      self._ids[0], *self._rule_args)
+            self._ended = (self.sid, ended)
+            self._ids[0] += used
+            # the new history is the finite dots and the finite old history
             self.sid, self.hist, self.n = out.copy(), hist, n
+            self._finite_hist = hist
             return out
         return self.step_ref(uv)
 
