@@ -36,8 +36,10 @@ class ReconstructNode:
                  prepare_ahead: bool = True):
         import numpy as np
 
+        from common.messages import decode
+
         from .correspond import MatchRules
-        from .live import FrameAssembler, LiveReconstructor
+        from .live import FrameAssembler, LiveReconstructor, markers_payload, markers_topic
         from .segments import SegmentRules
 
         sec = cfg.reconstruct
@@ -56,7 +58,10 @@ class ReconstructNode:
 
         warm_up()  # JIT now, not on the first frame (a first-frame stall would be drained)
         self.np = np
+        self._decode = decode
+        self._markers_payload = markers_payload
         self.studio = cfg.studio.name
+        self.topic = markers_topic(self.studio)
         self.src = src
         self.asm = FrameAssembler([c.id for c in cams], cfg.studio.rate_hz, sec.sync,
                                   sec.wait_ms, sec.tolerance_ms)
@@ -133,9 +138,7 @@ class ReconstructNode:
         ``busy_ns``: how long the loop had been busy (not waiting on its socket) when it read
         the message (an upper bound of the time it sat in the queue; 0 when unknown).
         """
-        from common.messages import decode
-
-        msg = decode(payload, "dots")
+        msg = self._decode(payload, "dots")
         if topic != f"dots/{msg['cam']}":
             self.ignored += 1
             return
@@ -166,13 +169,15 @@ class ReconstructNode:
         With ``send(topic, payload)`` each frame's markers go out as soon as they are encoded,
         not after the later frames of a backlog (the loop passes its publisher's send).
         """
-        from .live import markers_payload, markers_topic
-
         clock = time.time_ns if now_ns is None else (lambda: now_ns)
         now = clock()
-        out = []
         ready = self.asm.ready(now)
-        skip = set()
+        if not ready:
+            if self.prepare_ahead:
+                self._prepare()
+            return []
+        out = []
+        skip = ()
         if len(ready) > self.max_backlog:
             # far behind (machine overloaded): drain the queue instead of accumulating
             # latency — only the newest max_backlog frames are reconstructed, the
@@ -197,14 +202,17 @@ class ReconstructNode:
             t_ns = max(m["t_ns"] for m in msgs.values())
             dt = None
             if self.interpolate != "off" and self.asm.t_ref is not None:
-                dt = -self.asm.offset_frames
-                self.rec.interpolate = self.interpolate == "on" or bool(
-                    self.np.abs(dt).max() > 0.05)
+                # the offsets' largest magnitude in Python floats (the same test as numpy's
+                # on their array); the shift needs their array only when it is on
+                off = self.asm.offsets
+                self.rec.interpolate = self.interpolate == "on" or max(map(abs, off)) > 0.05
+                if self.rec.interpolate:
+                    dt = -self.np.array(off)
             fr = self.rec.step(k, uv, dt, t_ns)
             c1 = time.thread_time_ns()
             t1 = pub_ns = clock()
-            topic_ = markers_topic(self.studio)
-            payload = markers_payload(fr, self.src, self.seq, pub_ns)
+            topic_ = self.topic
+            payload = self._markers_payload(fr, self.src, self.seq, pub_ns)
             self.seq += 1
             if send is not None:
                 send(topic_, payload)
