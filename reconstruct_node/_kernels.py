@@ -311,7 +311,10 @@ def warm_up() -> None:
                      np.zeros((2, 2)), np.ones((2, 3)), P, np.full((1, 2), -1, np.int64),
                      np.zeros((1, 3)), 0)
     segments_conflict(i1, i1, i1, i1, np.ones(1, np.int64))
-    table_count(i1, 0, 0, np.zeros(2, np.int64), np.zeros(2, np.int64), np.zeros(2, np.int64))
+    z2 = [np.zeros(2, np.int64) for _ in range(5)]
+    pxy, pd = np.zeros((16, 2)), np.zeros((16, 3))
+    table_append(i1, 0, 0, np.zeros((1, 2)), np.zeros((1, 3)), *z2, pxy, pd, 0)
+    table_compact(i1, *z2[2:], pxy, pd, pxy.copy(), pd.copy())
     rays_point(P, c3, np.arange(2), np.zeros((2, 2)), np.ones((2, 3)))
     predict_claims(np.ones((1, 1)), np.zeros(1, np.int64), np.full(1, -1, np.int64), 0.02, 0.04)
     attach_select(c3, P, np.zeros(1, np.int64), D[0], np.zeros((1, 2)), np.ones((1, 3)),
@@ -1281,36 +1284,128 @@ def predict_claims_ref(d, cams, own_col, predict_m, amb):
     return out
 
 
+TABLE_BLOCK = 8  # rows a new segment's block of the table's pool holds before it moves
+
+
 @njit(cache=True, error_model="numpy")
-def table_count(ids, t, cam, cam_a, t0_a, n_a):
-    """One camera's dots of frame ``t`` counted into the segment table's id-indexed arrays:
-    a segment seen for the first time gets camera ``cam`` and first frame ``t``, every one
-    one more dot.  Returns False, changing nothing, when an id is beyond the arrays (the
-    caller grows them and calls again).  Reference: :func:`table_count_ref`."""
+def table_append(ids, t, cam, xy, dirs, cam_a, t0_a, n_a, off_a, cap_a, pool_xy, pool_d, top):
+    """One camera's dots of frame ``t`` appended to the segment table (kernel of
+    :meth:`~reconstruct_node.correspond.SegmentTable.add`).
+
+    The table's arrays are indexed by segment id: a segment seen for the first time gets
+    camera ``cam``, first frame ``t`` and a block of ``TABLE_BLOCK`` rows at the pool's
+    ``top``; a segment whose block is full moves to a block twice as large at the top (its
+    old rows copied; the old block is left as it was until the table compacts its pool);
+    then row ``n`` of its block gets the dot's ``xy (2,)`` and ``dirs (3,)`` and its count
+    ``n`` one more.  Returns ``(top, new segments)``, or, changing nothing, ``(-1, 0)`` when
+    an id is beyond the arrays and ``(-2 - rows needed, 0)`` when the pool is too small (the
+    caller grows them and calls again).  Reference: :func:`table_append_ref`."""
     N = n_a.shape[0]
     for i in range(ids.shape[0]):
         if ids[i] < 0 or ids[i] >= N:
-            return False
+            return -1, 0
+    need = top
     for i in range(ids.shape[0]):
         s = ids[i]
         if n_a[s] == 0:
+            need += TABLE_BLOCK
+        elif n_a[s] == cap_a[s]:
+            need += 2 * cap_a[s]
+    if need > pool_d.shape[0]:
+        return -2 - need, 0
+    n_new = 0
+    for i in range(ids.shape[0]):
+        s = ids[i]
+        n = n_a[s]
+        if n == 0:
             t0_a[s] = t
             cam_a[s] = cam
-        n_a[s] += 1
-    return True
+            off_a[s] = top
+            cap_a[s] = TABLE_BLOCK
+            top += TABLE_BLOCK
+            n_new += 1
+        elif n == cap_a[s]:
+            o = off_a[s]
+            for k in range(n):
+                pool_xy[top + k, 0] = pool_xy[o + k, 0]
+                pool_xy[top + k, 1] = pool_xy[o + k, 1]
+                pool_d[top + k, 0] = pool_d[o + k, 0]
+                pool_d[top + k, 1] = pool_d[o + k, 1]
+                pool_d[top + k, 2] = pool_d[o + k, 2]
+            off_a[s] = top
+            cap_a[s] = 2 * n
+            top += 2 * n
+        r = off_a[s] + n
+        pool_xy[r, 0] = xy[i, 0]
+        pool_xy[r, 1] = xy[i, 1]
+        pool_d[r, 0] = dirs[i, 0]
+        pool_d[r, 1] = dirs[i, 1]
+        pool_d[r, 2] = dirs[i, 2]
+        n_a[s] = n + 1
+    return top, n_new
 
 
-def table_count_ref(ids, t, cam, cam_a, t0_a, n_a):
-    """numpy reference of :func:`table_count` (ids unique)."""
+def table_append_ref(ids, t, cam, xy, dirs, cam_a, t0_a, n_a, off_a, cap_a, pool_xy, pool_d,
+                     top):
+    """numpy reference of :func:`table_append` (ids unique)."""
     ids = np.asarray(ids, np.int64)
     if len(ids) and (ids.min() < 0 or ids.max() >= len(n_a)):
-        return False
+        return -1, 0
     n = n_a[ids]
-    new = ids[n == 0]
-    t0_a[new] = t
-    cam_a[new] = cam
+    new = n == 0
+    full = ~new & (n == cap_a[ids])
+    need = top + TABLE_BLOCK * int(new.sum()) + 2 * int(cap_a[ids][full].sum())
+    if need > len(pool_d):
+        return -2 - need, 0
+    for i, s in enumerate(ids.tolist()):  # blocks are placed in dot order
+        if new[i]:
+            off_a[s], cap_a[s] = top, TABLE_BLOCK
+            top += TABLE_BLOCK
+        elif full[i]:
+            o, k = off_a[s], n[i]
+            pool_xy[top:top + k] = pool_xy[o:o + k]
+            pool_d[top:top + k] = pool_d[o:o + k]
+            off_a[s], cap_a[s] = top, 2 * k
+            top += 2 * k
+    t0_a[ids[new]] = t
+    cam_a[ids[new]] = cam
+    rows = off_a[ids] + n
+    pool_xy[rows] = xy
+    pool_d[rows] = dirs
     n_a[ids] = n + 1
-    return True
+    return top, int(new.sum())
+
+
+@njit(cache=True, error_model="numpy")
+def table_compact(live, n_a, off_a, cap_a, pool_xy, pool_d, new_xy, new_d):
+    """Copy the blocks of segments ``live`` into the fresh pool ``new_xy, new_d`` one after
+    another (each keeps its capacity; ``off_a`` updated); returns the new pool's top.
+    Reference: :func:`table_compact_ref`."""
+    top = 0
+    for i in range(live.shape[0]):
+        s = live[i]
+        o = off_a[s]
+        for k in range(n_a[s]):
+            new_xy[top + k, 0] = pool_xy[o + k, 0]
+            new_xy[top + k, 1] = pool_xy[o + k, 1]
+            new_d[top + k, 0] = pool_d[o + k, 0]
+            new_d[top + k, 1] = pool_d[o + k, 1]
+            new_d[top + k, 2] = pool_d[o + k, 2]
+        off_a[s] = top
+        top += cap_a[s]
+    return top
+
+
+def table_compact_ref(live, n_a, off_a, cap_a, pool_xy, pool_d, new_xy, new_d):
+    """numpy reference of :func:`table_compact`."""
+    top = 0
+    for s in np.asarray(live, np.int64).tolist():
+        o, k = off_a[s], n_a[s]
+        new_xy[top:top + k] = pool_xy[o:o + k]
+        new_d[top:top + k] = pool_d[o:o + k]
+        off_a[s] = top
+        top += cap_a[s]
+    return top
 
 
 @njit(cache=True, error_model="numpy")

@@ -51,7 +51,8 @@ import numpy as np
 from ._kernels import (any_pair_within, attach_select, build_candidates, check_geometry,
                        drop_outliers_nb, ghost_candidates, lone_ray_distances, predict_claims,
                        rays_point, refine_nview_nb, residual_support, safe_pairs_nb,
-                       segments_conflict, table_count, triangulate_nview_nb, triple_candidates,
+                       segments_conflict, table_append, table_compact,
+                       triangulate_nview_nb, triple_candidates,
                        two_ray_error_matrix, two_ray_error_stats)
 from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
 
@@ -107,6 +108,37 @@ class MatchRules:
         return cls(**kw)
 
 
+class _Rows:
+    """Read-only mapping segment id -> its rows ``(n, k)`` so far (a view of the table's pool
+    of ``k`` columns): ``SegmentTable.dirs`` and ``SegmentTable.xy``.  A view holds its
+    values until the table's second :meth:`~SegmentTable.forget_before` that compacts (the
+    pool it is in becomes the target of that compaction): use it within the frame."""
+
+    __slots__ = ("_tab", "_col")
+
+    def __init__(self, tab: "SegmentTable", col: str):
+        self._tab, self._col = tab, col
+
+    def __getitem__(self, s: int) -> np.ndarray:
+        tab = self._tab
+        if s not in tab.t0:
+            raise KeyError(s)
+        o = int(tab.off_a[s])
+        return getattr(tab, self._col)[o:o + int(tab.n_a[s])]
+
+    def get(self, s: int, default=None):
+        return self[s] if s in self._tab.t0 else default
+
+    def __contains__(self, s) -> bool:
+        return s in self._tab.t0
+
+    def __len__(self) -> int:
+        return len(self._tab.t0)
+
+    def __iter__(self):
+        return iter(self._tab.t0)
+
+
 class SegmentTable:
     """Every 2-D segment of every camera: camera, first frame and per-frame data.
 
@@ -114,79 +146,98 @@ class SegmentTable:
     direction (unit).  Live, segments grow as frames arrive; offline the
     table is filled for the whole take first, so that the overlap tests look
     ahead as the thesis's offline processing did.
+
+    The rows live in two pools (``pool_xy (R, 2)``, ``pool_d (R, 3)``), each segment in a
+    block of them that doubles (moving to the pool's top) when full, filled by one kernel
+    per camera and frame (:func:`~reconstruct_node._kernels.table_append`; no Python object
+    per dot); :attr:`dirs` and :attr:`xy` give a segment's rows as views of them.
     """
 
     def __init__(self):
         self.cam: dict[int, int] = {}
         self.t0: dict[int, int] = {}
-        self.dirs: dict[int, list] = {}
-        self.xy: dict[int, list] = {}
-        self._arr: dict[int, np.ndarray] = {}
-        # camera, first frame and dot count by segment id (ids are small, increasing, never
-        # reused), for the kernels: the same values as cam, t0 and len(dirs)
+        # camera, first frame, dot count, pool row of the block and its rows, by segment id
+        # (ids are small, increasing, never reused), for the kernels: the same values as
+        # cam and t0 for the segments in them
         self.cam_a = np.zeros(64, np.int64)
         self.t0_a = np.zeros(64, np.int64)
         self.n_a = np.zeros(64, np.int64)
-        # rows of forgotten segments, freed a few per add() (freeing thousands of row views
-        # at once cost 3-5 ms in the frame that forgot them); the more are waiting, the more
-        # each add() frees, so the list stays bounded however fast segments end
-        self._trash: list = []
+        self.off_a = np.zeros(64, np.int64)
+        self.cap_a = np.zeros(64, np.int64)
+        self.pool_xy = np.zeros((1024, 2))
+        self.pool_d = np.zeros((1024, 3))
+        self._top = 0  # pool rows in use (by blocks, or left by forgotten or moved ones)
+        self._spare = None  # the pools before the last compaction: the next one's target
+        self.dirs = _Rows(self, "pool_d")
+        self.xy = _Rows(self, "pool_xy")
+        self._trash: list = []  # (nothing to free row by row any more; kept for callers)
 
     def add(self, t: int, cam: int, sids: np.ndarray, xy: np.ndarray, dirs: np.ndarray) -> None:
-        D, XY = self.dirs, self.xy
         ids = np.asarray(sids, np.int64)
-        if not table_count(ids, int(t), int(cam), self.cam_a, self.t0_a, self.n_a):  # kernel
-            cap = max(2 * len(self.n_a), int(ids.max()) + 1)
-            for k in ("cam_a", "t0_a", "n_a"):
-                a = getattr(self, k)
-                setattr(self, k, np.concatenate([a, np.zeros(cap - len(a), np.int64)]))
-            table_count(ids, int(t), int(cam), self.cam_a, self.t0_a, self.n_a)
-        for s, d, x in zip(sids.tolist(), dirs, xy):
-            ds = D.get(s)
-            if ds is None:
-                self.t0[s] = t
-                self.cam[s] = cam
-                D[s] = [d]
-                XY[s] = [x]
-            else:
-                ds.append(d)
-                XY[s].append(x)
-        trash = self._trash
-        if trash:
-            del trash[-1 - len(trash) // 32:]
+        xy = np.ascontiguousarray(np.asarray(xy, np.float64).reshape(-1, 2))
+        dirs = np.ascontiguousarray(np.asarray(dirs, np.float64).reshape(-1, 3))
+        while True:
+            top, n_new = table_append(ids, int(t), int(cam), xy, dirs, self.cam_a, self.t0_a,
+                                      self.n_a, self.off_a, self.cap_a, self.pool_xy,
+                                      self.pool_d, self._top)  # kernel
+            if top >= 0:
+                break
+            if top == -1:  # an id beyond the id-indexed arrays
+                cap = max(2 * len(self.n_a), int(ids.max()) + 1)
+                for k in ("cam_a", "t0_a", "n_a", "off_a", "cap_a"):
+                    a = getattr(self, k)
+                    setattr(self, k, np.concatenate([a, np.zeros(cap - len(a), np.int64)]))
+            else:  # the pool is too small
+                cap = max(2 * len(self.pool_d), -2 - top)
+                for k, w in (("pool_xy", 2), ("pool_d", 3)):
+                    a = getattr(self, k)
+                    setattr(self, k, np.concatenate([a, np.zeros((cap - len(a), w))]))
+        self._top = top
+        if n_new:
+            T0, CAM = self.t0, self.cam
+            for s in ids[self.n_a[ids] == 1].tolist():
+                T0[s] = t
+                CAM[s] = cam
 
     def t1(self, s: int) -> int:
         """Last frame of segment ``s`` so far."""
-        return self.t0[s] + len(self.dirs[s]) - 1
+        return self.t0[s] + int(self.n_a[s]) - 1
 
     def dir_window(self, s: int, a: int, b: int) -> np.ndarray:
-        """Ray directions (b - a + 1, 3) of frames a..b (inclusive, within the segment)."""
-        t0 = self.t0[s]
-        arr = self._arr.get(s)
-        ds = self.dirs[s]
-        if b == a:
-            return ds[a - t0][None]  # one frame: a view of its row
-        if arr is None or len(arr) != len(ds):  # none yet, or the segment grew since (live)
-            if 2 * (b - a + 1) < len(ds):
-                return np.asarray(ds[a - t0:b - t0 + 1])  # a short window of a long segment
-            arr = np.asarray(ds)
-            self._arr[s] = arr
-        return arr[a - t0:b - t0 + 1]
+        """Ray directions (b - a + 1, 3) of frames a..b (inclusive, within the segment): a
+        view of its rows in the pool."""
+        o = int(self.off_a[s]) - self.t0[s]
+        return self.pool_d[o + a:o + b + 1]
 
     def ended_before(self, t: int) -> list[int]:
         """Segments whose last frame is before ``t``."""
-        D = self.dirs
-        return [s for s, a in self.t0.items() if a + len(D[s]) - 1 < t]
+        if not self.t0:
+            return []
+        ids = np.fromiter(self.t0, np.int64, len(self.t0))
+        return ids[self.t0_a[ids] + self.n_a[ids] - 1 < t].tolist()
 
     def forget_before(self, t: int, gone: list[int] | None = None) -> None:
         """Drop segments that ended before frame ``t`` (bounded memory live); ``gone``:
-        :meth:`ended_before` of t when the caller has it already."""
-        trash = self._trash
+        :meth:`ended_before` of t when the caller has it already.  The pool is compacted
+        (kernel :func:`~reconstruct_node._kernels.table_compact`) once less than half of
+        its used rows belong to the remaining segments, into the pools the previous
+        compaction left when they are large enough (no fresh memory to fault in)."""
         for s in (self.ended_before(t) if gone is None else gone):
-            for d in (self.cam, self.t0, self._arr):
-                d.pop(s, None)
-            trash.append(self.dirs.pop(s, None))
-            trash.append(self.xy.pop(s, None))
+            self.cam.pop(s, None)
+            self.t0.pop(s, None)
+        live = np.fromiter(self.t0, np.int64, len(self.t0))
+        used = int(self.cap_a[live].sum())
+        if self._top > 4096 and 2 * used < self._top:
+            R = max(1024, 2 * used)
+            spare = self._spare
+            if spare is not None and len(spare[1]) >= R:
+                new_xy, new_d = spare  # memory written before: no fresh pages to fault in
+            else:
+                new_xy, new_d = np.empty((R, 2)), np.empty((R, 3))
+            self._top = table_compact(live, self.n_a, self.off_a, self.cap_a, self.pool_xy,
+                                      self.pool_d, new_xy, new_d)
+            self._spare = (self.pool_xy, self.pool_d)
+            self.pool_xy, self.pool_d = new_xy, new_d
 
 
 @dataclass
@@ -338,15 +389,17 @@ class Grouper:
         """(max, mean, overlap frames) of the two-ray error of segments sa, sb around frame t."""
         tab = self.table
         w = self.rules.window if w is None else w
-        T0, DS = tab.t0, tab.dirs
+        T0, N = tab.t0, tab.n_a
         t0a, t0b = T0[sa], T0[sb]
         a = max(t0a, t0b, t - w)
-        b = min(t0a + len(DS[sa]) - 1, t0b + len(DS[sb]) - 1, t + w)
+        b = min(t0a + int(N[sa]) - 1, t0b + int(N[sb]) - 1, t + w)
         if b < a:
             return np.inf, np.inf, 0
         ca, cb = tab.cam[sa], tab.cam[sb]
-        emax, emean = two_ray_error_stats(self.centers[ca], tab.dir_window(sa, a, b),
-                                          self.centers[cb], tab.dir_window(sb, a, b))
+        pool, off = tab.pool_d, tab.off_a
+        oa, ob = int(off[sa]) - t0a, int(off[sb]) - t0b  # the windows as views of the pool
+        emax, emean = two_ray_error_stats(self.centers[ca], pool[oa + a:oa + b + 1],
+                                          self.centers[cb], pool[ob + a:ob + b + 1])
         return float(emax), float(emean), b - a + 1
 
     def _triangulate(self, xy: np.ndarray, mask: np.ndarray, refine: bool,

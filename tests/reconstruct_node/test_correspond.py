@@ -29,22 +29,48 @@ def test_segment_table_arrays_follow_the_dicts():
 
 
 def test_dir_window_is_the_segment_rows_while_it_grows():
-    """dir_window (one-frame windows as views, cached arrays, short windows of long segments
-    converted alone): always the rows a..b of the segment, C-contiguous for the kernels."""
+    """dir_window, dirs and xy (views of the table's pool, whose blocks move as segments grow
+    and which compacts when segments are forgotten): always exactly the rows added, against
+    a plain dict-of-lists model, C-contiguous for the kernels."""
     rng = np.random.default_rng(8)
     tab = SegmentTable()
-    sids = np.arange(3, dtype=np.int64)
-    for t in range(120):
-        tab.add(t, 0, sids, rng.normal(size=(3, 2)), rng.normal(size=(3, 3)))
+    model_d: dict = {}
+    model_xy: dict = {}
+    t0: dict = {}
+    next_id, live = 0, []
+    n_compact = 0
+    for t in range(700):
+        live = [s for s in live if rng.random() < 0.97]
+        new = list(range(next_id, next_id + int(rng.integers(0, 3))))
+        next_id += len(new)
+        live += new
+        sids = np.array(rng.permutation(live), np.int64)
+        xy, d = rng.normal(size=(len(sids), 2)), rng.normal(size=(len(sids), 3))
+        tab.add(t, 0, sids, xy, d)
+        for k, s in enumerate(sids.tolist()):
+            t0.setdefault(s, t)
+            model_d.setdefault(s, []).append(d[k].copy())
+            model_xy.setdefault(s, []).append(xy[k].copy())
+        if t % 50 == 49:
+            pool = tab.pool_d
+            tab.forget_before(t - 20)
+            n_compact += tab.pool_d is not pool
+            for s in [s for s in t0 if t0[s] + len(model_d[s]) - 1 < t - 20]:
+                del t0[s], model_d[s], model_xy[s]
+        assert sorted(tab.t0) == sorted(t0)
         for s in sids.tolist():
             t1 = tab.t1(s)
-            for a, b in ((max(0, t - 30), t1), (max(0, t1 - 4), t1), (0, t1),
-                         (int(rng.integers(0, t1 + 1)), t1)):
+            assert t1 == t0[s] + len(model_d[s]) - 1
+            np.testing.assert_array_equal(tab.dirs[s], np.array(model_d[s]))
+            np.testing.assert_array_equal(tab.xy[s], np.array(model_xy[s]))
+            for a, b in ((max(t0[s], t - 30), t1), (max(t0[s], t1 - 4), t1), (t0[s], t1),
+                         (int(rng.integers(t0[s], t1 + 1)), t1), (t1, t1)):
                 b = max(a, min(b, t1))
                 got = tab.dir_window(s, a, b)
-                want = np.asarray(tab.dirs[s])[a:b + 1]
+                want = np.array(model_d[s])[a - t0[s]:b - t0[s] + 1]
                 assert got.shape == want.shape and got.flags["C_CONTIGUOUS"]
                 np.testing.assert_array_equal(got, want)
+    assert n_compact >= 1 and max(len(v) for v in model_d.values()) > 64  # blocks moved
 
 
 def test_grouper_candidate_build_invariant_on_a_walk_with_dropouts():

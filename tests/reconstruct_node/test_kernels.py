@@ -507,22 +507,59 @@ def test_predict_claims_matches_reference():
     assert n_claims > 0 and n_own > 0
 
 
-def test_table_count_matches_reference():
-    from reconstruct_node._kernels import table_count, table_count_ref
+def test_table_append_and_compact_match_reference():
+    """table_append / table_compact against their numpy references: the id-indexed arrays,
+    the pools (every row), the returned top and new count, and the two 'grow first' answers
+    (which change nothing); segments run long enough that their blocks move twice."""
+    from reconstruct_node._kernels import (table_append, table_append_ref, table_compact,
+                                           table_compact_ref)
 
     rng = np.random.default_rng(2)
-    arrs = {k: [np.zeros(50, np.int64) for _ in range(3)] for k in ("nb", "ref")}
-    for t in range(60):
-        ids = rng.choice(60, int(rng.integers(0, 8)), replace=False).astype(np.int64)
+
+    def fresh():
+        return [np.zeros(50, np.int64) for _ in range(5)] + [np.zeros((700, 2)),
+                                                             np.zeros((700, 3))]
+
+    arrs = {"nb": fresh(), "ref": fresh()}
+    tops = {"nb": 0, "ref": 0}
+    live: list = []
+    n_moved = n_full = 0
+    for t in range(80):
+        live = [s for s in live if rng.random() < 0.93]
+        live += [int(s) for s in rng.choice(np.arange(50), 3, replace=False)
+                 if s not in live and rng.random() < 0.3 and arrs["ref"][2][s] == 0]
+        ids = np.array(rng.permutation(live), np.int64)
+        xy, d = rng.normal(size=(len(ids), 2)), rng.normal(size=(len(ids), 3))
         cam = int(rng.integers(0, 4))
-        a = table_count(ids, t, cam, *arrs["nb"])
-        b = table_count_ref(ids, t, cam, *arrs["ref"])
+        before = [a.copy() for a in arrs["nb"]]
+        a = table_append(ids, t, cam, xy, d, *arrs["nb"], tops["nb"])
+        b = table_append_ref(ids, t, cam, xy, d, *arrs["ref"], tops["ref"])
         assert a == b
+        if a[0] < 0:
+            n_full += 1
+            for u, v in zip(arrs["nb"], before):
+                np.testing.assert_array_equal(u, v)
+            break
+        tops = {"nb": a[0], "ref": b[0]}
         for u, v in zip(arrs["nb"], arrs["ref"]):
             np.testing.assert_array_equal(u, v)
-    assert not table_count(np.array([50], np.int64), 0, 0, *arrs["nb"])  # beyond: unchanged
+        n_moved += int((arrs["nb"][4] > 8).sum())
+    assert n_moved > 0 and n_full == 1  # blocks moved; the pool ran out (asked to grow)
+    assert table_append(np.array([50], np.int64), 0, 0, np.zeros((1, 2)), np.zeros((1, 3)),
+                        *arrs["nb"], tops["nb"]) == (-1, 0)  # an id beyond the arrays
     for u, v in zip(arrs["nb"], arrs["ref"]):
         np.testing.assert_array_equal(u, v)
+    keep = np.array([s for s in range(50) if arrs["nb"][2][s] and s % 3], np.int64)
+    new = {k: (np.zeros((700, 2)), np.zeros((700, 3))) for k in arrs}
+    old_off, old_pool = arrs["nb"][3].copy(), arrs["nb"][6].copy()
+    ta = table_compact(keep, *arrs["nb"][2:5], *arrs["nb"][5:], *new["nb"])
+    tb = table_compact_ref(keep, *arrs["ref"][2:5], *arrs["ref"][5:], *new["ref"])
+    assert ta == tb and 0 < ta < tops["nb"]
+    for u, v in zip(arrs["nb"] + list(new["nb"]), arrs["ref"] + list(new["ref"])):
+        np.testing.assert_array_equal(u, v)
+    for s in keep.tolist():  # every kept segment's rows moved with their values
+        o, o1, n = old_off[s], arrs["nb"][3][s], arrs["nb"][2][s]
+        np.testing.assert_array_equal(new["nb"][1][o1:o1 + n], old_pool[o:o + n])
 
 
 def test_rays_point_matches_reference():
