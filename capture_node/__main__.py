@@ -11,8 +11,9 @@ config.  SIGINT/SIGTERM stop it cleanly.
 The per-frame work is :func:`capture_node.pipeline.step`; this module is the poll loop around it.
 The loop keeps the time from a frame's capture (its ``t_ns``) to the end of its ``zmq`` send
 short: housekeeping (status, garbage collection, the detector's periodic background estimate)
-runs after the send, the collector does not scan the start-up objects (``gc.freeze``), sleeps to
-a paced frame's due time have a 1 us timer slack, and the node can ask for a short scheduler
+runs after the send (a live node's background estimate half a period after the frame's
+capture, in the quiet part of the period: ``UPKEEP_AT``), the collector does not scan the
+start-up objects (``gc.freeze``), sleeps to a paced frame's due time have a 1 us timer slack, and the node can ask for a short scheduler
 slice (``--sched-slice-us``, off by default) or, with the privilege (CAP_SYS_NICE or an
 RLIMIT_RTPRIO, e.g. the deploy unit's ``LimitRTPRIO``), SCHED_FIFO (``--realtime``, the deployed
 mode).  ``--latency-log`` keeps every frame's capture->publish time (the soak,
@@ -46,6 +47,11 @@ TIMER_SLACK_NS = 1000
 #: the scheduler slice the node asks for by default (Linux >= 6.12 EEVDF custom slice, no
 #: privilege needed; 0: the kernel's default). Off: 60 s soaks showed no gain from 100 us.
 SCHED_SLICE_US = 0
+#: a live node runs a frame's heavy upkeep (the detector's periodic background estimate,
+#: ~0.5 ms) this fraction of a frame period after the frame's capture time, not right after its
+#: send: out of the part of the period where the other cameras detect the same instant's frame
+#: and the reconstruct node reads and steps it
+UPKEEP_AT = 0.5
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -217,7 +223,7 @@ def run(args) -> int:
     from common.transport import Heartbeat, Publisher, install_signal_handlers, set_realtime
 
     from .cli import load_mask
-    from .pipeline import after_publish, make_state, step
+    from .pipeline import after_publish, make_state, step, upkeep_due
 
     if args.realtime and not 1 <= args.realtime <= 99:
         raise InputError(f"--realtime {args.realtime}: expected a priority 1-99 (0 = off)")
@@ -269,6 +275,8 @@ def run(args) -> int:
     gc.disable()  # collections run in the loop, after a frame is published
     n_young = 0
     send = pub.send
+    live = bool(getattr(src, "live", False))
+    upkeep_ns = int(UPKEEP_AT * 1e9 / (src.rate_hz or s.fps))
     try:
         while not stop.is_set():
             if end is not None and time.monotonic() >= end:
@@ -312,6 +320,10 @@ def run(args) -> int:
                     t_log.append(frame.t_ns)
                     read_log.append(t_hand - frame.t_ns)
                 hb.item(lat * 1e-6)
+                if live and upkeep_due(state):  # in the quiet part of the period
+                    wait = frame.t_ns + upkeep_ns - time.time_ns()
+                    if wait > 0:
+                        time.sleep(wait * 1e-9)
                 after_publish(state, frame)  # the detector's periodic estimate, after the send
             # housekeeping after the frame is out
             hb.state = src.state

@@ -90,6 +90,30 @@ def test_after_publish_runs_the_background_estimate_for_the_next_frame():
         assert fixed.detector.refresh_background(f.image) is False
 
 
+def test_upkeep_due_tells_the_frames_after_which_the_estimate_runs():
+    """upkeep_due (the node defers those frames' upkeep to the quiet part of the period) is
+    True after exactly the frames whose after_publish runs the background estimate, False for
+    a fixed background and threshold."""
+    from capture_node.detect import BACKGROUND_EVERY
+    from capture_node.pipeline import upkeep_due
+
+    rng = np.random.default_rng(4)
+    frames = [Frame(k, k, spots.render((120, 160), 4, rng)[0], 0)
+              for k in range(3 * BACKGROUND_EVERY + 3)]
+    fixed_state = make_state("c1", 160, 120, threshold=20.0, background=8.0)
+    for st in (make_state("c1", 160, 120), fixed_state):
+        due, ran = [], []
+        for k, f in enumerate(frames):
+            st, _ = step(st, f)
+            due.append(upkeep_due(st))
+            ran.append(st.detector.refresh_background(f.image))
+            assert upkeep_due(st) is False  # done: nothing left for this frame
+            if k == 40:
+                st.detector.restart_background()
+        assert due == ran
+        assert (sum(ran) >= 2) == (st is not fixed_state) and (sum(ran) == 0) == (st is fixed_state)
+
+
 def test_step_payload_is_the_schema_encoding_byte_for_byte():
     """The pre-built dots map gives exactly what common.messages.encode (validated) gives."""
     from common.messages import encode
@@ -503,23 +527,32 @@ def test_sched_slice_keeps_nice_and_policy():
 
 
 _RT_CHILD = """
-import logging, os, sys, threading
+import logging, os, sys, threading, time
 logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(levelname)s %(message)s")
 cap_eff = int([l for l in open("/proc/self/status") if l.startswith("CapEff")][0].split()[1], 16)
 go = threading.Event()
 th = threading.Thread(target=go.wait, daemon=True)
 th.start()
-from common.transport import set_realtime
+from common.transport import Publisher, set_realtime
 set_realtime(10, reset_on_fork=False)  # as capture_node.__main__.run does
+pub = Publisher("tcp://127.0.0.1:0", bind="tcp://127.0.0.1:*")  # starts the ZeroMQ threads
+time.sleep(0.2)  # they set their own policy as they start
+io = []
+for t in os.listdir("/proc/self/task"):
+    if open(f"/proc/self/task/{t}/comm").read().startswith("ZMQbg"):
+        io.append((os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority))
 print("RESULT", os.sched_getscheduler(0), os.sched_getscheduler(th.native_id),
-      os.sched_getparam(0).sched_priority, (cap_eff >> 23) & 1)
+      os.sched_getparam(0).sched_priority, (cap_eff >> 23) & 1,
+      os.sched_getparam(th.native_id).sched_priority, len(io), min(io)[0], min(io)[1],
+      max(io)[0], max(io)[1])
+pub.close()
 go.set()
 """
 
 
-def _realtime_child(rtprio: int):
+def _realtime_child(rtprio: int | None):
     """The capture node's set_realtime(10) in a child without CAP_SYS_NICE (dropped from root's bounding set) and
-    RLIMIT_RTPRIO = rtprio: (stdout lines, RESULT fields)."""
+    RLIMIT_RTPRIO = rtprio (None: as this process is): (stdout lines, RESULT fields)."""
     import ctypes
     import resource
 
@@ -529,7 +562,7 @@ def _realtime_child(rtprio: int):
             ctypes.CDLL(None, use_errno=True).prctl(24, 23, 0, 0, 0)  # PR_CAPBSET_DROP
 
     cp = subprocess.run([sys.executable, "-c", _RT_CHILD], capture_output=True, text=True,
-                        timeout=60, preexec_fn=pre)
+                        timeout=60, preexec_fn=None if rtprio is None else pre)
     assert cp.returncode == 0, cp.stderr
     res = [ln.split()[1:] for ln in cp.stdout.splitlines() if ln.startswith("RESULT")]
     assert res, cp.stdout
@@ -541,31 +574,47 @@ def test_realtime_without_privilege_warns_and_runs_normal():
     """--realtime without CAP_SYS_NICE or an RLIMIT_RTPRIO: a warning and normal priority for
     every thread; the node goes on."""
     try:
-        out, (pol, pol_thread, prio, has_cap) = _realtime_child(0)
+        out, (pol, pol_thread, prio, has_cap, *io) = _realtime_child(0)
     except (subprocess.SubprocessError, OSError) as e:
         pytest.skip(f"cannot set up the unprivileged child: {e}")
     if has_cap:
         pytest.skip("the child kept CAP_SYS_NICE")
     assert (pol, pol_thread, prio) == (os.SCHED_OTHER, os.SCHED_OTHER, 0)
+    assert io[1] >= 1 and (io[2], io[3], io[4], io[5]) == (os.SCHED_OTHER, 0, os.SCHED_OTHER, 0)
     assert "WARNING --realtime 10:" in out and "the node runs at normal priority" in out
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO: Linux")
 def test_realtime_with_rlimit_rtprio_runs_fifo_unprivileged():
     """With RLIMIT_RTPRIO >= the priority (the deploy unit's LimitRTPRIO=10) a node without
-    CAP_SYS_NICE gets SCHED_FIFO for all its threads, without a warning."""
+    CAP_SYS_NICE gets SCHED_FIFO for all its threads, its ZeroMQ I/O threads included, without
+    a warning."""
     import resource
 
     if resource.getrlimit(resource.RLIMIT_RTPRIO)[1] < 10 and os.geteuid() != 0:
         pytest.skip("RLIMIT_RTPRIO hard limit below 10")
     try:
-        out, (pol, pol_thread, prio, has_cap) = _realtime_child(10)
+        out, (pol, pol_thread, prio, has_cap, *io) = _realtime_child(10)
     except subprocess.SubprocessError as e:  # e.g. a container without CAP_SYS_RESOURCE
         pytest.skip(f"cannot raise RLIMIT_RTPRIO to 10 here: {e}")
     if has_cap:
         pytest.skip("the child kept CAP_SYS_NICE")
     assert "WARNING" not in out
-    assert (pol, pol_thread, prio) == (os.SCHED_FIFO, os.SCHED_FIFO, 10)
+    assert (pol, pol_thread, prio, io[0]) == (os.SCHED_FIFO, os.SCHED_FIFO, 10, 10)
+    assert io[1] >= 1 and (io[2], io[3], io[4], io[5]) == (os.SCHED_FIFO, 10, os.SCHED_FIFO, 10)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO: Linux")
+def test_realtime_gives_the_zeromq_io_threads_the_loops_priority():
+    """set_realtime(10) with the privilege (this process's): the loop, the threads already
+    there and the ZeroMQ I/O threads started after it all run SCHED_FIFO 10 (the I/O threads one
+    above the loop were measured and not kept: docs/realtime.md)."""
+    out, (pol, pol_thread, prio, has_cap, *io) = _realtime_child(None)
+    if pol != os.SCHED_FIFO:
+        pytest.skip("no privilege for SCHED_FIFO here")
+    assert (pol_thread, prio, io[0]) == (os.SCHED_FIFO, 10, 10)
+    assert io[1] >= 1 and (io[2], io[3], io[4], io[5]) == (os.SCHED_FIFO, 10, os.SCHED_FIFO, 10)
+    assert "WARNING" not in out
 
 
 def test_node_bad_realtime_priority_exits_2(tmp_path):
