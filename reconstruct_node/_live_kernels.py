@@ -8,13 +8,11 @@ per frame.
 * :func:`uv_pairs` — a camera's dots ``(N, >=2)`` (the ``dots`` message's ``(N, 3)`` ``<f4``
   view, or any float array) as contiguous float64 pixel pairs ``(N, 2)`` and whether all are
   finite (``np.asarray(uv, float)[:, :2]`` and ``np.isfinite(...).all()``);
-* :func:`place_labels` — a frame's labelled points in the marker order, the rest as the
-  unlabelled points (the end of :meth:`reconstruct_node.live.LiveReconstructor.step`);
 * :func:`markers_arrays` — the ``markers`` message's arrays in their wire dtypes (``<f4``,
   the support clipped to ``<u2``) and whether the unlabelled points are all finite
   (:func:`reconstruct_node.live.markers_payload`).
 
-Letters: N dots, P points of a frame, M labelled markers, K unlabelled points.
+Letters: N dots, M labelled markers, K unlabelled points.
 """
 from __future__ import annotations
 
@@ -42,52 +40,6 @@ def uv_pairs_ref(dots: np.ndarray) -> tuple[np.ndarray, bool]:
     """numpy reference of :func:`uv_pairs`."""
     uv = np.ascontiguousarray(np.asarray(dots, float)[:, :2])
     return uv, bool(np.isfinite(uv).all())
-
-
-@njit(cache=True, error_model="numpy")
-def place_labels(lab, xyz_m, residual_m, support, M):
-    """Labelled points by marker, ``lab (P,)`` the label of each point (-1 none, else < M).
-
-    Returns ``(xyz (M, 3), residual (M,), support (M,) int64, unlabeled (K, 3), ok)``: NaN
-    and 0 where no point carries the label, a later point of the same label over an earlier
-    one; ``ok`` False (nothing else meaningful) when a label is ``>= M``.
-    """
-    P = lab.shape[0]
-    xyz = np.full((M, 3), np.nan)
-    res = np.full(M, np.nan)
-    sup = np.zeros(M, np.int64)
-    K = 0
-    for i in range(P):
-        if lab[i] >= M:
-            return xyz, res, sup, np.empty((0, 3)), False
-        if lab[i] < 0:
-            K += 1
-    unl = np.empty((K, 3))
-    k = 0
-    for i in range(P):
-        m = lab[i]
-        if m >= 0:
-            for j in range(3):
-                xyz[m, j] = xyz_m[i, j]
-            res[m] = residual_m[i]
-            sup[m] = support[i]
-        else:
-            for j in range(3):
-                unl[k, j] = xyz_m[i, j]
-            k += 1
-    return xyz, res, sup, unl, True
-
-
-def place_labels_ref(lab, xyz_m, residual_m, support, M):
-    """numpy reference of :func:`place_labels` (raises IndexError for a label >= M)."""
-    xyz = np.full((M, 3), np.nan)
-    res = np.full(M, np.nan)
-    sup = np.zeros(M, np.int64)
-    ok = lab >= 0
-    xyz[lab[ok]] = xyz_m[ok]
-    res[lab[ok]] = residual_m[ok]
-    sup[lab[ok]] = support[ok]
-    return xyz, res, sup, xyz_m[~ok].reshape(-1, 3), True
 
 
 @njit(cache=True, error_model="numpy")
@@ -130,6 +82,4 @@ def warm_up() -> None:
     ro = np.frombuffer(d.tobytes(), np.float32).reshape(2, 3)
     for a in (ro, d, d.astype(np.float64), np.zeros((2, 2))):
         uv_pairs(a)
-    x = np.zeros((2, 3))
-    place_labels(np.array([0, -1], np.int64), x, np.zeros(2), np.zeros(2, np.int64), 18)
-    markers_arrays(np.zeros((18, 3)), np.zeros(18), np.zeros(18, np.int64), x)
+    markers_arrays(np.zeros((18, 3)), np.zeros(18), np.zeros(18, np.int64), np.zeros((2, 3)))

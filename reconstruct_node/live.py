@@ -435,20 +435,17 @@ class LiveReconstructor:
         lab = self.labeller.step(t, fr.tids, fr.xyz_m)
         if self._pool is not None:
             self._watch_labels(t, lab)
-        placed = None
-        P = len(lab)
-        X, R, S = fr.xyz_m, fr.residual_m, fr.support
-        if (type(lab) is np.ndarray and lab.dtype == _I8 and X.dtype == _F8 and R.dtype == _F8
-                and S.dtype == _I8 and X.shape == (P, 3) and R.shape == (P,) and S.shape == (P,)
-                and lab.flags.c_contiguous and X.flags.c_contiguous and R.flags.c_contiguous
-                and S.flags.c_contiguous):
-            placed = lk.place_labels(lab, X, R, S, _M)  # one kernel, not a dozen numpy calls
-        if placed is None or not placed[4]:  # other types, or a label out of range (raises)
-            placed = lk.place_labels_ref(lab, X, R, S, _M)
-        xyz, res, sup, unl, _ = placed
+        M = len(MARKERS)
+        xyz = np.full((M, 3), np.nan)
+        res = np.full(M, np.nan)
+        sup = np.zeros(M, np.int64)
+        ok = lab >= 0
+        xyz[lab[ok]] = fr.xyz_m[ok]
+        res[lab[ok]] = fr.residual_m[ok]
+        sup[lab[ok]] = fr.support[ok]
         if t % 120 == 0 and t > self.keep_frames:
             self.grouper.forget_before(t - self.keep_frames)
-        return LiveFrame(frame, xyz, res, sup, unl, t_ns,
+        return LiveFrame(frame, xyz, res, sup, fr.xyz_m[~ok].reshape(-1, 3), t_ns,
                          sum(1 for c in self.ids if c in uv_by_cam))
 
 

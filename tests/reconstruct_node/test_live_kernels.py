@@ -41,23 +41,6 @@ def test_uv_pairs_matches_reference(dtype, cols):
                     np.isfinite(d[:, :2]).all()))
 
 
-def test_place_labels_matches_reference():
-    rng = np.random.default_rng(1)
-    for P in (0, 1, 5, 18, 30):
-        for _ in range(20):
-            lab = rng.integers(-3, M, P).astype(np.int64)  # duplicates and several negatives
-            X, R = rng.random((P, 3)), rng.random(P)
-            S = rng.integers(0, 16, P).astype(np.int64)
-            got, want = lk.place_labels(lab, X, R, S, M), lk.place_labels_ref(lab, X, R, S, M)
-            for g, w in zip(got, want):
-                _same(g, w)
-    lab = np.array([0, M], np.int64)
-    assert lk.place_labels(lab, np.zeros((2, 3)), np.zeros(2), np.zeros(2, np.int64), M)[4] \
-        is False
-    with pytest.raises(IndexError):
-        lk.place_labels_ref(lab, np.zeros((2, 3)), np.zeros(2), np.zeros(2, np.int64), M)
-
-
 def test_markers_arrays_matches_reference():
     rng = np.random.default_rng(2)
     for K in (0, 1, 6):
