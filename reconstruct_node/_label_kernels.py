@@ -12,6 +12,9 @@ same floating-point values: labels must not change).
   order (:func:`gather_compact_ref`), the most rigid partners, the mean squared
   z-score over them (:func:`eval_costs_ref`): what
   :meth:`reconstruct_node.label.Labeller._costs` computes per candidate;
+* :func:`new_label_costs` — the new threads' costs as each free label (one
+  :func:`query_costs` batch, with the frame's distances, new points and free
+  labels found in the same call);
 * :func:`finish_step` — what the step does every frame once the new threads are
   labelled, in one call: the left/right swap tests and the mirror tests (every
   ``swap_every`` frames) and the distance statistics of the labelled points
@@ -203,6 +206,100 @@ def query_costs(D, pts, cand, kn, lab, excl, mirror, n, s1, s2, floor, min_sampl
             if B[order[i]]:
                 b = True
         bor[q] = b
+
+
+@njit(cache=True)
+def new_label_costs(xyz, lab, mirror, n, s1, s2, floor, min_samples, partners):
+    """The new threads' costs as each free label, for their minimum-cost assignment.
+
+    Returns ``new`` (U,) the unlabelled points, ``free`` (F,) the labels no point has,
+    ``cost`` (U, F) the cost of each new point as each free label (partners: all the
+    labelled points; inf without one), ``fin`` the same with 1e9 for the infinite costs
+    (what the assignment is solved on) and ``bor`` (F,) whether a free label's cost used
+    mirrored statistics: the arithmetic of :func:`new_label_costs_ref`.
+    """
+    P = xyz.shape[0]
+    M = n.shape[0]
+    D = np.empty((P, P))
+    for i in range(P):
+        for j in range(P):
+            dx = xyz[i, 0] - xyz[j, 0]
+            dy = xyz[i, 1] - xyz[j, 1]
+            dz = xyz[i, 2] - xyz[j, 2]
+            D[i, j] = math.sqrt(dx * dx + dy * dy + dz * dz)
+    used = np.zeros(M, np.bool_)
+    K = 0
+    for p in range(P):
+        if lab[p] >= 0:
+            used[lab[p]] = True
+            K += 1
+    kn = np.empty(K, np.int64)
+    new = np.empty(P - K, np.int64)
+    K = 0
+    U = 0
+    for p in range(P):
+        if lab[p] >= 0:
+            kn[K] = p
+            K += 1
+        else:
+            new[U] = p
+            U += 1
+    F = 0
+    for L in range(M):
+        if not used[L]:
+            F += 1
+    free = np.empty(F, np.int64)
+    F = 0
+    for L in range(M):
+        if not used[L]:
+            free[F] = L
+            F += 1
+    cost = np.full((U, F), np.inf)
+    bor = np.zeros(F, np.bool_)
+    S = np.empty(K)
+    Mu = np.empty(K)
+    B = np.empty(K, np.bool_)
+    cols = np.empty(K, np.int64)
+    order = np.empty(K, np.int64)
+    ex = np.zeros(K, np.bool_)
+    if U and K:
+        for j in range(F):
+            c = _gather1(free[j], lab, kn, ex, mirror, n, s1, s2, floor, min_samples,
+                         S, Mu, B, cols)
+            if c == 0:
+                continue
+            npk = _pick(S, c, partners, order)
+            for u in range(U):
+                cost[u, j] = _cost_at(D, new[u], kn, Mu, S, cols, order, npk)
+            b = False
+            for i in range(npk):
+                if B[order[i]]:
+                    b = True
+            bor[j] = b
+    fin = np.empty((U, F))
+    for u in range(U):
+        for j in range(F):
+            fin[u, j] = cost[u, j] if np.isfinite(cost[u, j]) else 1e9
+    return new, free, cost, fin, bor
+
+
+def new_label_costs_ref(xyz, lab, mirror, n, s1, s2, floor, min_samples, partners):
+    """:func:`new_label_costs` in numpy, as the step computed it before (one batch of
+    :func:`query_costs_ref` over the free labels)."""
+    new = np.flatnonzero(lab < 0)
+    known = lab >= 0
+    used = np.zeros(n.shape[0], bool)
+    used[lab[known]] = True
+    free = np.flatnonzero(~used)
+    kn = np.flatnonzero(known)
+    c = np.full((len(free), len(new)), np.inf)
+    bor = np.zeros(len(free), bool)
+    if len(kn) and len(new) and len(free):
+        query_costs_ref(pair_dist_ref(xyz), np.ascontiguousarray(np.broadcast_to(
+            new, (len(free), len(new)))), free, kn, lab, np.zeros((len(free), len(kn)), bool),
+            mirror, n, s1, s2, floor, min_samples, partners, c, bor)
+    cost = np.ascontiguousarray(c.T)
+    return new, free, cost, np.where(np.isfinite(cost), cost, 1e9), bor
 
 
 #: event codes of :func:`finish_step` (rows of ``ev``: swap: code, pair, point of a, point
@@ -500,6 +597,7 @@ def warm_up() -> None:
     query_costs(D, lab[None, :1], lab[:1], lab, lab, np.zeros((1, 3), np.bool_), lab, z + 10.0,
                 z, z, 0.01, 10.0, 6, out, bor)
     n_ = z + 10.0
+    new_label_costs(xyz, np.array([0, -1, 1], np.int64), lab, n_, z, z, 0.01, 10.0, 6)
     finish_step(xyz, lab.copy(), True, True, np.array([[0, 1]], np.int64), lab, n_, z.copy(),
                 z.copy(), 0.01, 10.0, 6, 4.0, 3, 16.0, np.zeros(1, np.int64),
                 np.zeros(1, np.int64), np.zeros((2, 5), np.int64), np.zeros((2, 2)))

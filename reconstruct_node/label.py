@@ -642,19 +642,12 @@ class Labeller:
         """New threads get the free label of best fit (minimum-cost assignment with a margin)."""
         r = self.rules
         st = self.state
-        new = np.flatnonzero(lab < 0)
-        if not len(new):
+        # cost (U, len(free)); bor: per free label (the costs as _FrameCache.costs gives them)
+        new, free, cost, fin, bor = _lk.new_label_costs(
+            np.ascontiguousarray(fr.xyz, dtype=float), lab, MIRROR, st.n, st.s1, st.s2,
+            float(r.std_floor_m), float(r.min_samples), int(r.partners))
+        if not len(new) or not len(free):
             return
-        known = lab >= 0
-        used = np.zeros(M, bool)
-        used[lab[known]] = True
-        free = np.flatnonzero(~used)
-        if not len(free):
-            return
-        kn = np.flatnonzero(known)
-        c, bor = fr.costs(np.broadcast_to(new, (len(free), len(new))), free, kn, None, lab)
-        cost = c.T  # (U, len(free)); bor: per free label
-        fin = np.where(np.isfinite(cost), cost, 1e9)
         rows, cols = linear_sum_assignment(fin)
         acc = []
         for i, j in zip(rows, cols):

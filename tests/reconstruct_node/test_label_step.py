@@ -365,13 +365,37 @@ def test_finish_step_kernel_matches_numpy(seed):
 class _NumpyLabeller(Labeller):
     """Labeller.step with the numpy references of its kernels (the step as it was)."""
 
-    def _finish(self, t, tids, lab, xyz):
-        saved = lk.finish_step
-        lk.finish_step = lk.finish_step_ref
+    def step(self, t, tids, xyz):
+        saved = lk.finish_step, lk.new_label_costs
+        lk.finish_step, lk.new_label_costs = lk.finish_step_ref, lk.new_label_costs_ref
         try:
-            super()._finish(t, tids, lab, xyz)
+            return super().step(t, tids, xyz)
         finally:
-            lk.finish_step = saved
+            lk.finish_step, lk.new_label_costs = saved
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_new_label_costs_kernel_matches_numpy(seed):
+    """new_label_costs == new_label_costs_ref: new points, free labels, costs, the costs the
+    assignment is solved on and the mirrored flags, element for element."""
+    rng = np.random.default_rng(seed)
+    st, walk = _random_state(rng, floor_ties=seed % 2 == 0)
+    finite = 0
+    for _ in range(20):
+        P = int(rng.integers(0, M + 3))
+        xyz = walk[int(rng.integers(len(walk)))][rng.permutation(M)[:min(P, M)]]
+        if P > M:
+            xyz = np.concatenate([xyz, rng.normal(0, 0.5, (P - M, 3))])
+        xyz = np.ascontiguousarray(xyz)
+        lab = np.full(P, -1, np.int64)
+        K = int(rng.integers(0, min(P, M) + 1))
+        lab[rng.choice(P, K, replace=False)] = rng.choice(M, K, replace=False)
+        args = (xyz, lab, MIRROR, st.n, st.s1, st.s2, 0.01, 10.0, 6)
+        got, want = lk.new_label_costs(*args), lk.new_label_costs_ref(*args)
+        for x, y in zip(got, want):
+            assert x.shape == y.shape and np.array_equal(x, y)
+        finite += int(np.isfinite(got[2]).any())
+    assert finite > 5
 
 
 @pytest.mark.parametrize("seed", range(4))
