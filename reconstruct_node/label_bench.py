@@ -33,7 +33,7 @@ from types import SimpleNamespace
 import numpy as np
 
 TAKES = {"soak": (7, 20.0), "bench": (0, 8.0)}
-BRANCHES = ("_dedupe", "_assign_new", "_swaps", "_accumulate")
+BRANCHES = ("_dedupe", "_assign_new", "_finish")
 
 
 def record(take: str, cache_dir: Path) -> list:
