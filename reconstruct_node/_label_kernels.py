@@ -220,13 +220,7 @@ def new_label_costs(xyz, lab, mirror, n, s1, s2, floor, min_samples, partners):
     """
     P = xyz.shape[0]
     M = n.shape[0]
-    D = np.empty((P, P))
-    for i in range(P):
-        for j in range(P):
-            dx = xyz[i, 0] - xyz[j, 0]
-            dy = xyz[i, 1] - xyz[j, 1]
-            dz = xyz[i, 2] - xyz[j, 2]
-            D[i, j] = math.sqrt(dx * dx + dy * dy + dz * dz)
+    D = pair_dist(xyz)
     used = np.zeros(M, np.bool_)
     K = 0
     for p in range(P):
@@ -348,13 +342,7 @@ def finish_step(xyz, lab, do_swaps, mirror_on, lr_pairs, mirror, n, s1, s2, floo
     """
     P = lab.shape[0]
     M = n.shape[0]
-    D = np.empty((P, P))
-    for i in range(P):
-        for j in range(P):
-            dx = xyz[i, 0] - xyz[j, 0]
-            dy = xyz[i, 1] - xyz[j, 1]
-            dz = xyz[i, 2] - xyz[j, 2]
-            D[i, j] = math.sqrt(dx * dx + dy * dy + dz * dz)
+    D = pair_dist(xyz)
     pos = np.full(M, -1, np.int64)
     K = 0
     for p in range(P):
