@@ -241,8 +241,9 @@ def live_step_phases(seconds: float = 20.0, seed: int = 7, skip: int = 10) -> di
                 acc[name] += time.thread_time() - t0
         return run
 
-    for tr in lr.trackers:
+    for tr in lr.trackers:  # step: the generic path; step_pairs: the message dots' path
         tr.step = timed(tr.step, "tracking")
+        tr.step_pairs = timed(tr.step_pairs, "tracking")
     lr.table.add = timed(lr.table.add, "table")
     lr.grouper.step = timed(lr.grouper.step, "grouper")
     lr.labeller.step = timed(lr.labeller.step, "labeller")
