@@ -170,7 +170,6 @@ class SegmentTable:
         self._spare = None  # the pools before the last compaction: the next one's target
         self.dirs = _Rows(self, "pool_d")
         self.xy = _Rows(self, "pool_xy")
-        self._trash: list = []  # (nothing to free row by row any more; kept for callers)
 
     def add(self, t: int, cam: int, sids: np.ndarray, xy: np.ndarray, dirs: np.ndarray) -> None:
         ids = np.asarray(sids, np.int64)

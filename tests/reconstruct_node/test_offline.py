@@ -432,9 +432,10 @@ def test_offline_labelling_when_no_frame_has_every_marker():
 
 
 def test_segment_table_frees_forgotten_rows_as_fast_as_segments_end():
-    """Forgotten segments' rows are freed a few per add(), but never fall behind: 4 cameras
-    each ending 10 one-frame segments a frame (flickering stray dots) for 2000 frames leave a
-    bounded backlog (freeing one entry per add() left 76 more every frame: 152,000)."""
+    """Forgotten segments' rows are reclaimed as fast as segments end: 4 cameras each ending
+    10 one-frame segments a frame (flickering stray dots) for 2000 frames keep the row pools
+    bounded (80,000 segments, 40 alive at a time: compaction keeps the pool at a few
+    thousand rows instead of 80,000 blocks)."""
     import numpy as np
 
     from reconstruct_node.correspond import SegmentTable
@@ -448,4 +449,4 @@ def test_segment_table_frees_forgotten_rows_as_fast_as_segments_end():
             tab.add(t, c, ids, np.zeros((10, 2)), np.zeros((10, 3)))
         tab.forget_before(t)
     assert len(tab.t0) == 40
-    assert len(tab._trash) < 1000
+    assert tab._top <= 8192 and len(tab.pool_d) <= 8192 and len(tab.pool_xy) <= 8192
