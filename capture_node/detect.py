@@ -236,6 +236,14 @@ class Detector:
         self._frames = 0
         self._bg_ahead = False
 
+    @property
+    def background_due(self) -> bool:
+        """Whether :meth:`refresh_background` has the periodic estimate to run now (every
+        ``BACKGROUND_EVERY`` frames after the first, automatic background or threshold only,
+        not already run ahead)."""
+        return bool(self._auto and self._frames and not self._frames % BACKGROUND_EVERY
+                    and not self._bg_ahead)
+
     def refresh_background(self, frame: np.ndarray) -> bool:
         """Run the periodic automatic background and threshold estimate now, from ``frame``,
         if the next :meth:`detect` call is due for it (every ``BACKGROUND_EVERY`` frames after
@@ -247,8 +255,7 @@ class Detector:
         :meth:`restart_background`) is still estimated inside :meth:`detect`.  Returns whether
         the estimate ran.
         """
-        if (not self._auto or self._frames == 0 or self._frames % BACKGROUND_EVERY
-                or self._bg_ahead):
+        if not self.background_due:
             return False
         self._update_background(_check_frame(frame, self.width, self.height))
         self._set_levels()

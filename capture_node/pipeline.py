@@ -18,7 +18,7 @@ import numpy as np
 from common.errors import InputError
 from common.messages import SCHEMA_VERSION, encode, topic
 
-from .detect import BACKGROUND_EVERY, Detector
+from .detect import Detector
 from .sources import Frame
 
 log = logging.getLogger(__name__)
@@ -170,13 +170,10 @@ def upkeep_due(state: CaptureState) -> bool:
     """Whether :func:`after_publish` has work to do after the frame just stepped (the
     detector's periodic background estimate, ~0.4-0.6 ms on a cold cache, every
     ``BACKGROUND_EVERY``-th frame with an automatic background or threshold): the node then
-    runs it in the quiet part of the frame period instead of right after the send.  The same
-    condition as :meth:`Detector.refresh_background`'s (tested against it); False when the
-    detector does not have it."""
-    det = state.detector
-    n = getattr(det, "_frames", 0)
-    return bool(getattr(det, "_auto", False) and n and not n % BACKGROUND_EVERY
-                and not getattr(det, "_bg_ahead", True))
+    runs it in the quiet part of the frame period instead of right after the send
+    (:attr:`Detector.background_due`, the condition :meth:`Detector.refresh_background`
+    itself tests)."""
+    return state.detector.background_due
 
 
 def step(state: CaptureState, frame: Frame, triggered: bool = False):
