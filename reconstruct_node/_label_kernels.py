@@ -209,23 +209,15 @@ def query_costs(D, pts, cand, kn, lab, excl, mirror, n, s1, s2, floor, min_sampl
 
 
 @njit(cache=True)
-def new_label_costs(xyz, lab, mirror, n, s1, s2, floor, min_samples, partners):
-    """The new threads' costs as each free label, for their minimum-cost assignment.
-
-    Returns ``new`` (U,) the unlabelled points, ``free`` (F,) the labels no point has,
-    ``cost`` (U, F) the cost of each new point as each free label (partners: all the
-    labelled points; inf without one), ``fin`` the same with 1e9 for the infinite costs
-    (what the assignment is solved on) and ``bor`` (F,) whether a free label's cost used
-    mirrored statistics: the arithmetic of :func:`new_label_costs_ref`.
-    """
-    P = xyz.shape[0]
-    M = n.shape[0]
-    D = pair_dist(xyz)
-    used = np.zeros(M, np.bool_)
+def _labelled(lab, M):
+    """The frame's points split by label: ``kn`` the labelled points and ``new`` the others
+    (point indices, in order), ``pos`` (M,) each label's point (-1: none)."""
+    P = lab.shape[0]
+    pos = np.full(M, -1, np.int64)
     K = 0
     for p in range(P):
         if lab[p] >= 0:
-            used[lab[p]] = True
+            pos[lab[p]] = p
             K += 1
     kn = np.empty(K, np.int64)
     new = np.empty(P - K, np.int64)
@@ -238,6 +230,24 @@ def new_label_costs(xyz, lab, mirror, n, s1, s2, floor, min_samples, partners):
         else:
             new[U] = p
             U += 1
+    return kn, new, pos
+
+
+@njit(cache=True)
+def new_label_costs(xyz, lab, mirror, n, s1, s2, floor, min_samples, partners):
+    """The new threads' costs as each free label, for their minimum-cost assignment.
+
+    Returns ``new`` (U,) the unlabelled points, ``free`` (F,) the labels no point has,
+    ``cost`` (U, F) the cost of each new point as each free label (partners: all the
+    labelled points; inf without one), ``fin`` the same with 1e9 for the infinite costs
+    (what the assignment is solved on) and ``bor`` (F,) whether a free label's cost used
+    mirrored statistics: the arithmetic of :func:`new_label_costs_ref`.
+    """
+    M = n.shape[0]
+    D = pair_dist(xyz)
+    kn, new, pos = _labelled(lab, M)
+    used = pos >= 0
+    K, U = kn.shape[0], new.shape[0]
     F = 0
     for L in range(M):
         if not used[L]:
@@ -340,21 +350,10 @@ def finish_step(xyz, lab, do_swaps, mirror_on, lr_pairs, mirror, n, s1, s2, floo
 
     Same arithmetic as the step's numpy form (tests: the step as it was, event for event).
     """
-    P = lab.shape[0]
     M = n.shape[0]
     D = pair_dist(xyz)
-    pos = np.full(M, -1, np.int64)
-    K = 0
-    for p in range(P):
-        if lab[p] >= 0:
-            pos[lab[p]] = p
-            K += 1
-    kn = np.empty(K, np.int64)
-    K = 0
-    for p in range(P):
-        if lab[p] >= 0:
-            kn[K] = p
-            K += 1
+    kn, _, pos = _labelled(lab, M)
+    K = kn.shape[0]
     nev = 0
     if do_swaps:
         S = np.empty(K)
