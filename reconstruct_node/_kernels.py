@@ -1287,6 +1287,18 @@ def predict_claims_ref(d, cams, own_col, predict_m, amb):
 TABLE_BLOCK = 8  # rows a new segment's block of the table's pool holds before it moves
 
 
+@njit(cache=True, inline="always")
+def _copy_rows(src_xy, src_d, o, dst_xy, dst_d, top, n):
+    """Rows o..o+n-1 of a table pool (xy, dirs) to rows top..top+n-1 of another (or the same,
+    above them)."""
+    for k in range(n):
+        dst_xy[top + k, 0] = src_xy[o + k, 0]
+        dst_xy[top + k, 1] = src_xy[o + k, 1]
+        dst_d[top + k, 0] = src_d[o + k, 0]
+        dst_d[top + k, 1] = src_d[o + k, 1]
+        dst_d[top + k, 2] = src_d[o + k, 2]
+
+
 @njit(cache=True, error_model="numpy")
 def table_append(ids, t, cam, xy, dirs, cam_a, t0_a, n_a, off_a, cap_a, pool_xy, pool_d, top):
     """One camera's dots of frame ``t`` appended to the segment table (kernel of
@@ -1325,13 +1337,7 @@ def table_append(ids, t, cam, xy, dirs, cam_a, t0_a, n_a, off_a, cap_a, pool_xy,
             top += TABLE_BLOCK
             n_new += 1
         elif n == cap_a[s]:
-            o = off_a[s]
-            for k in range(n):
-                pool_xy[top + k, 0] = pool_xy[o + k, 0]
-                pool_xy[top + k, 1] = pool_xy[o + k, 1]
-                pool_d[top + k, 0] = pool_d[o + k, 0]
-                pool_d[top + k, 1] = pool_d[o + k, 1]
-                pool_d[top + k, 2] = pool_d[o + k, 2]
+            _copy_rows(pool_xy, pool_d, off_a[s], pool_xy, pool_d, top, n)
             off_a[s] = top
             cap_a[s] = 2 * n
             top += 2 * n
@@ -1384,13 +1390,7 @@ def table_compact(live, n_a, off_a, cap_a, pool_xy, pool_d, new_xy, new_d):
     top = 0
     for i in range(live.shape[0]):
         s = live[i]
-        o = off_a[s]
-        for k in range(n_a[s]):
-            new_xy[top + k, 0] = pool_xy[o + k, 0]
-            new_xy[top + k, 1] = pool_xy[o + k, 1]
-            new_d[top + k, 0] = pool_d[o + k, 0]
-            new_d[top + k, 1] = pool_d[o + k, 1]
-            new_d[top + k, 2] = pool_d[o + k, 2]
+        _copy_rows(pool_xy, pool_d, off_a[s], new_xy, new_d, top, n_a[s])
         off_a[s] = top
         top += cap_a[s]
     return top
