@@ -187,12 +187,7 @@ def query_costs(D, pts, cand, kn, lab, excl, mirror, n, s1, s2, floor, min_sampl
     partner order, the ``partners`` smallest standard deviations (ties: lower column), the
     mean squared z-score; the arithmetic of :func:`query_costs_ref`.
     """
-    K = kn.shape[0]
-    S = np.empty(K)
-    Mu = np.empty(K)
-    B = np.empty(K, np.bool_)
-    cols = np.empty(K, np.int64)
-    order = np.empty(K, np.int64)
+    S, Mu, B, cols, order, _ = _query_scratch(kn.shape[0])
     for q in range(pts.shape[0]):
         c = _gather1(cand[q], lab, kn, excl[q], mirror, n, s1, s2, floor, min_samples,
                      S, Mu, B, cols)
@@ -206,6 +201,14 @@ def query_costs(D, pts, cand, kn, lab, excl, mirror, n, s1, s2, floor, min_sampl
             if B[order[i]]:
                 b = True
         bor[q] = b
+
+
+@njit(cache=True)
+def _query_scratch(K):
+    """Scratch of :func:`_gather1` / :func:`_pick` / :func:`_cost_at` for K labelled points:
+    standard deviations, means, mirrored flags, partner columns, order, exclusions."""
+    return (np.empty(K), np.empty(K), np.empty(K, np.bool_), np.empty(K, np.int64),
+            np.empty(K, np.int64), np.zeros(K, np.bool_))
 
 
 @njit(cache=True)
@@ -260,12 +263,7 @@ def new_label_costs(xyz, lab, mirror, n, s1, s2, floor, min_samples, partners):
             F += 1
     cost = np.full((U, F), np.inf)
     bor = np.zeros(F, np.bool_)
-    S = np.empty(K)
-    Mu = np.empty(K)
-    B = np.empty(K, np.bool_)
-    cols = np.empty(K, np.int64)
-    order = np.empty(K, np.int64)
-    ex = np.zeros(K, np.bool_)
+    S, Mu, B, cols, order, ex = _query_scratch(K)
     if U and K:
         for j in range(F):
             c = _gather1(free[j], lab, kn, ex, mirror, n, s1, s2, floor, min_samples,
@@ -356,12 +354,7 @@ def finish_step(xyz, lab, do_swaps, mirror_on, lr_pairs, mirror, n, s1, s2, floo
     K = kn.shape[0]
     nev = 0
     if do_swaps:
-        S = np.empty(K)
-        Mu = np.empty(K)
-        B = np.empty(K, np.bool_)
-        cols = np.empty(K, np.int64)
-        order = np.empty(K, np.int64)
-        ex = np.zeros(K, np.bool_)
+        S, Mu, B, cols, order, ex = _query_scratch(K)
         ca = np.empty(2)
         cb = np.empty(2)
         NP = lr_pairs.shape[0]
