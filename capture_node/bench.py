@@ -21,6 +21,12 @@ the ground truth of rendered spots (pixel-integrated Gaussians, FWHM 3 px, peaks
 background 8 DN, read noise 2 DN, shot noise), the Cramér-Rao bound for that noise, their ratio,
 the pixel-locking ("sawtooth") amplitude measured on noise-free frames over a sweep of subpixel
 phases, the detection rate and the false positives on noise-only frames.
+
+Detection row (``bench = detect-detection``): the default estimator with the automatic
+background and threshold on 750 fresh 640x480 frames of 40 markers (30,000 markers): markers
+missed, the detection rate and its one-sided 95 % lower bound (Clopper-Pearson; with none missed
+it is 99.990 %), dots matched to no marker, and the false positives per frame on 300 noise-only
+frames.
 """
 from __future__ import annotations
 
@@ -244,10 +250,58 @@ def accuracy_rows(quick: bool) -> list[dict]:
     return rows
 
 
+#: frames of the detection-rate row: 750 x 40 = 30,000 markers, enough for a 95 % lower bound
+#: above 99.99 % when none is missed (quick mode: 25 frames)
+DETECTION_FRAMES = 750
+NOISE_FRAMES = 300
+
+
+def _rate_lower_bound(k: int, n: int, conf: float = 0.95) -> float:
+    """One-sided Clopper-Pearson lower bound on a rate after k successes in n trials."""
+    if n == 0 or k == 0:
+        return 0.0
+    from scipy.stats import beta
+
+    return float(beta.ppf(1.0 - conf, k, n - k + 1))
+
+
+def detection_rows(quick: bool) -> list[dict]:
+    """The detection rate on enough markers to bound it near 100 %, and false positives.
+
+    The default estimator with the automatic background and threshold (as a node runs it) on
+    fresh noisy 640x480 frames of 40 markers; a marker counts as detected when a dot lies within
+    1.5 px of its true centre.  ``rate_lo95`` is the one-sided 95 % Clopper-Pearson lower bound
+    of the rate; ``false_pos_per_frame`` is over ``noise_frames`` noise-only frames.
+    """
+    rng = np.random.default_rng(17)
+    W, H, n = 640, 480, 40
+    n_frames = 25 if quick else DETECTION_FRAMES
+    n_noise = 10 if quick else NOISE_FRAMES
+    det = Detector(W, H)
+    found = total = extra = 0
+    for i in range(n_frames):
+        img, uv, _ = spots.render((H, W), n, rng)
+        dots = det.detect(img)
+        _, ok, j = _match(dots, uv)
+        found += int(ok.sum())
+        total += len(uv)
+        extra += len(dots) - len(np.unique(j))  # dots matched to no marker
+        if (i + 1) % 250 == 0:
+            print(f"detection: {i + 1}/{n_frames} frames", file=sys.stderr, flush=True)
+    fp = 0
+    for _ in range(n_noise):
+        fp += len(det.detect(spots.add_noise(np.full((H, W), spots.BACKGROUND_DN), rng)))
+    return [{"bench": "detect-detection", "case": f"{W}x{H} n={n} x{n_frames}",
+             "impl": det.estimator, "markers": total, "missed": total - found,
+             "detection_rate": found / total, "rate_lo95": _rate_lower_bound(found, total),
+             "unmatched_dots": extra, "noise_frames": n_noise,
+             "false_pos_per_frame": fp / n_noise}]
+
+
 def run(quick: bool) -> list[dict]:
     """Rows of ``lumocap bench detect`` (see the module docstring)."""
     assert set(ESTIMATORS) >= {"paraboloid", "logparabola", "gauss2d", "gauss", "precise"}
-    return speed_rows(quick) + accuracy_rows(quick)
+    return speed_rows(quick) + accuracy_rows(quick) + detection_rows(quick)
 
 
 if __name__ == "__main__":

@@ -30,3 +30,18 @@ def test_bench_detect_quick_rows(monkeypatch):
     assert g["detection_rate"] == 1.0 and g["false_pos_per_frame"] == 0
     assert g["rms_over_crb"] < 1.3 and g["sawtooth_px"] < 0.005
     assert acc["paraboloid"]["sawtooth_px"] > g["sawtooth_px"]
+    d, = [r for r in rows if r["bench"] == "detect-detection"]
+    assert d["impl"] == "gauss" and d["markers"] == 25 * 40 and d["noise_frames"] == 10
+    assert d["missed"] == 0 and d["detection_rate"] == 1.0 and d["false_pos_per_frame"] == 0
+    assert d["unmatched_dots"] == 0
+    assert math.isclose(d["rate_lo95"], 0.05 ** (1 / 1000))
+
+
+def test_rate_lower_bound():
+    # none missed: the bound is alpha ** (1 / n) (99.990 % for the full row's 30,000 markers)
+    assert math.isclose(bench._rate_lower_bound(30000, 30000), 0.05 ** (1 / 30000))
+    assert bench._rate_lower_bound(30000, 30000) > 0.9999
+    assert bench._rate_lower_bound(0, 10) == 0.0
+    # one miss in 30,000 lowers it below 99.99 %
+    lo = bench._rate_lower_bound(29999, 30000)
+    assert 0.9998 < lo < 0.9999
