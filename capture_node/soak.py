@@ -1,7 +1,7 @@
 """Soak test of several capture nodes on this machine (issue 3, the node target).
 
     python -m capture_node.soak [--nodes 4] [--fps 120] [--seconds 300] [--width 640]
-                                [--height 480] [--markers 18] [--json FILE]
+                                [--height 480] [--markers 18] [--no-realtime] [--json FILE]
 
 Starts ``--nodes`` capture-node processes, each reading a looping, paced ``images:`` source of
 rendered spot frames (pre-loaded: no rendering or decoding per frame; a virtual camera that keeps
@@ -14,7 +14,9 @@ zmq send, every frame, from the log each node writes with ``--latency-log``): p5
 the run and p99 of every minute, split into capture->frame in hand (the wake-up) and frame in
 hand->sent with that path's CPU time, and capture->receive percentiles measured by the
 subscriber.
-The load average is sampled every 10 s.  Prints a final table; ``--json`` writes the summary and
+The nodes run as deploy/capture-node@.service runs them (``--realtime 10``: SCHED_FIFO, set by
+each node after its start-up) unless ``--no-realtime`` (normal priority, the soaks before
+2026-12-17 evening).  The load average is sampled every 10 s.  Prints a final table; ``--json`` writes the summary and
 a PNG beside it (latency histograms and per-minute p99).
 """
 from __future__ import annotations
@@ -32,8 +34,17 @@ from pathlib import Path
 
 import numpy as np
 
+#: the SCHED_FIFO priority of deploy/capture-node@.service (``--realtime 10``)
+DEPLOY_RT = 10
+
 EXIT_RE = re.compile(r"capture-\S+: (\d+) frames, \d+ dots, dropped (\d+).*?"
                      r"(?:cpu ([0-9.]+) s in ([0-9.]+) s)?$", re.M)
+
+
+def node_args(realtime: bool, extra) -> list:
+    """Every node's extra arguments: the deploy unit's ``--realtime`` unless not ``realtime``,
+    then ``extra`` (``--node-arg``; a later option wins)."""
+    return (["--realtime", str(DEPLOY_RT)] if realtime else []) + list(extra)
 
 
 def main(argv=None) -> int:
@@ -50,9 +61,14 @@ def main(argv=None) -> int:
                     "the simulated studio live (sim:builtin:walk at --fps, cameras cam1..camN "
                     "of the default rig, one scene epoch: the nodes' frames are due at the "
                     "same instants, like triggered cameras)")
+    ap.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
+                    help=f"run the nodes as the deploy unit does (--realtime {DEPLOY_RT}: "
+                    "SCHED_FIFO, set after start-up); --no-realtime: normal priority")
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
-                    help="extra capture-node argument (repeat; e.g. --node-arg=--realtime=10)")
+                    help="extra capture-node argument (repeat; after --realtime, so a later "
+                    "--node-arg=--realtime=N wins)")
     a = ap.parse_args(argv)
+    a.node_arg = node_args(a.realtime, a.node_arg)
     if a.nodes < 1 or a.fps <= 0 or a.seconds <= 0:
         ap.error("--nodes, --fps and --seconds must be positive")
 
@@ -185,7 +201,8 @@ def main(argv=None) -> int:
         rows.append(row)
     summary = {"nodes": a.nodes, "fps": a.fps, "width": a.width, "height": a.height,
                "markers": a.markers, "source": "sim" if a.sim else "images",
-               "node_args": a.node_arg, "seconds": elapsed, "rows": rows,
+               "realtime": bool(a.realtime), "node_args": a.node_arg, "seconds": elapsed,
+               "rows": rows,
                "minute_publish_p99_ms": minute_p99,
                "load_average_samples": loads, "load_average_end": os.getloadavg()}
     print(_table(summary))

@@ -46,6 +46,8 @@ from pathlib import Path
 import numpy as np
 import zmq
 
+from capture_node.soak import DEPLOY_RT
+
 WALK_SEED = 7
 
 
@@ -125,7 +127,7 @@ class _Log:
 
 #: SCHED_FIFO priorities of the deploy units (deploy/capture-node@.service,
 #: deploy/reconstruct-node.service): the node above the capture nodes
-CAPTURE_RT, NODE_RT = 10, 20
+CAPTURE_RT, NODE_RT = DEPLOY_RT, 20
 
 
 def node_args(args) -> list:
