@@ -117,8 +117,11 @@ class Camera:
     def R(self) -> np.ndarray:
         """World→camera rotation (3, 3)."""
         self._require_extrinsics()
-        if self._R is None or not np.array_equal(self._R[1], self.rvec):
-            self._R = (rodrigues(self.rvec), self.rvec.copy())
+        # cached per rvec value (rvec may be reassigned or changed in place); its bytes are a
+        # cheaper key than np.array_equal, which cost ~5 us per access on the offline path
+        key = self.rvec.tobytes()
+        if self._R is None or self._R[1] != key:
+            self._R = (rodrigues(self.rvec), key)
         return self._R[0]
 
     @property

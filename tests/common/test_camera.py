@@ -135,3 +135,15 @@ def test_in_image_bounds():
     cam = CAMS[0]
     m = cam.in_image(np.array([[-0.5, -0.5], [639.5, 479.5], [-0.6, 10], [10, 479.6]]))
     assert m.tolist() == [True, True, False, False]
+
+
+def test_rotation_cache_follows_rvec():
+    """Camera.R is cached per rvec value: a changed (in place or reassigned) rvec gives its R."""
+    cam = Camera.look_at("c", 640, 480, 500.0, (3.0, 0.0, 1.0), (0.0, 0.0, 1.0))
+    R0 = cam.R.copy()
+    assert cam.R is cam.R  # cached
+    cam.rvec[0] += 0.1  # in place
+    np.testing.assert_allclose(cam.R, rodrigues(cam.rvec))
+    assert not np.allclose(cam.R, R0)
+    cam.rvec = cam.rvec - np.array([0.1, 0.0, 0.0])  # reassigned
+    np.testing.assert_allclose(cam.R, R0, atol=1e-12)
