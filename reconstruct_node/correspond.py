@@ -54,7 +54,7 @@ from ._kernels import (any_pair_within, attach_select, build_candidates, check_g
                        segments_conflict, table_append, table_compact,
                        triangulate_nview_nb, triple_candidates,
                        two_ray_error_matrix, two_ray_error_stats)
-from .triangulate import point_ray_distance, refine_nview, triangulate_nview, two_ray_error  # noqa: F401
+from .triangulate import point_ray_distance
 
 
 def _tri(P, xy, mask=None):
@@ -446,7 +446,6 @@ class Grouper:
             return X
         rows, e = rows[keep], e[:, keep]
         worst = np.nanargmax(np.nan_to_num(e, nan=-1), axis=0)
-        emax = e[worst, np.arange(len(rows))]
         # leave the worst ray out and see how far it is from the others' point
         m2 = mask[:, rows].copy()
         m2[worst, np.arange(len(rows))] = False
