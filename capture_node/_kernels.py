@@ -97,32 +97,82 @@ def _half_width(img, yc, xc, dy, dx, half16, max_r, c16, n16, H, W):
     return float(max_r + 1)
 
 
+@njit(cache=True, inline="always")
+def _blur_in(img, y, x):
+    """16 B at (y, x), not on the border (no edge clamping)."""
+    r0 = np.int32(img[y - 1, x - 1]) + 2 * np.int32(img[y - 1, x]) + np.int32(img[y - 1, x + 1])
+    r1 = np.int32(img[y, x - 1]) + 2 * np.int32(img[y, x]) + np.int32(img[y, x + 1])
+    r2 = np.int32(img[y + 1, x - 1]) + 2 * np.int32(img[y + 1, x]) + np.int32(img[y + 1, x + 1])
+    return r0 + 2 * r1 + r2
+
+
 @njit(cache=True)
+def _hw2(c16, n16, f2, half16):
+    """:func:`_half_width` when it stops by the second step (``f2`` the blurred value there, not
+    on the border); -1 when the walk goes on."""
+    if n16 < half16:
+        return (c16 - half16) / (c16 - n16)
+    if f2 < half16:
+        return 1 + (n16 - half16) / (n16 - f2)
+    return -1.0
+
+
+@njit(cache=True, inline="always")
 def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
     """Shape test of the blob whose maximum is (yc, xc); ``blk[j, i]`` the blurred values
-    (16 B) of its 3x3 block."""
+    (16 B) of its 3x3 block.
+
+    Away from the border (3 px) the eight walks take their second step from eight blurs made
+    here without edge clamping (:func:`_hw2`); a walk that goes on, and every walk near the
+    border, runs :func:`_half_width`.  Inlined into :func:`_finish` (its one caller): no call
+    and no reference counting per dot.
+    """
     half16 = bg16 + 0.5 * peak16
     max_r = int(math.ceil(max_width)) + 1
+    c16 = blk[1, 1]
     wmin = 1e30
     wmax = 0.0
-    for d in range(4):
-        if d == 0:
-            dy, dx, step = 0, 1, 1.0
-        elif d == 1:
-            dy, dx, step = 1, 0, 1.0
-        elif d == 2:
-            dy, dx, step = 1, 1, math.sqrt(2.0)
-        else:
-            dy, dx, step = 1, -1, math.sqrt(2.0)
-        c16 = blk[1, 1]
-        w = step * (_half_width(img, yc, xc, dy, dx, half16, max_r, c16, blk[1 + dy, 1 + dx],
-                                H, W)
-                    + _half_width(img, yc, xc, -dy, -dx, half16, max_r, c16,
-                                  blk[1 - dy, 1 - dx], H, W))
-        if w < wmin:
-            wmin = w
-        if w > wmax:
-            wmax = w
+    if 3 <= yc < H - 3 and 3 <= xc < W - 3 and max_r >= 2:
+        for d in range(4):
+            if d == 0:
+                dy, dx, step = 0, 1, 1.0
+            elif d == 1:
+                dy, dx, step = 1, 0, 1.0
+            elif d == 2:
+                dy, dx, step = 1, 1, math.sqrt(2.0)
+            else:
+                dy, dx, step = 1, -1, math.sqrt(2.0)
+            na = blk[1 + dy, 1 + dx]
+            nb = blk[1 - dy, 1 - dx]
+            ha = _hw2(c16, na, float(_blur_in(img, yc + 2 * dy, xc + 2 * dx)), half16)
+            if ha < 0.0:
+                ha = _half_width(img, yc, xc, dy, dx, half16, max_r, c16, na, H, W)
+            hb = _hw2(c16, nb, float(_blur_in(img, yc - 2 * dy, xc - 2 * dx)), half16)
+            if hb < 0.0:
+                hb = _half_width(img, yc, xc, -dy, -dx, half16, max_r, c16, nb, H, W)
+            w = step * (ha + hb)
+            if w < wmin:
+                wmin = w
+            if w > wmax:
+                wmax = w
+    else:
+        for d in range(4):
+            if d == 0:
+                dy, dx, step = 0, 1, 1.0
+            elif d == 1:
+                dy, dx, step = 1, 0, 1.0
+            elif d == 2:
+                dy, dx, step = 1, 1, math.sqrt(2.0)
+            else:
+                dy, dx, step = 1, -1, math.sqrt(2.0)
+            w = step * (_half_width(img, yc, xc, dy, dx, half16, max_r, c16,
+                                    blk[1 + dy, 1 + dx], H, W)
+                        + _half_width(img, yc, xc, -dy, -dx, half16, max_r, c16,
+                                      blk[1 - dy, 1 - dx], H, W))
+            if w < wmin:
+                wmin = w
+            if w > wmax:
+                wmax = w
     if wmax > max_width:
         return False
     if wmin <= 0.0 or wmax / wmin > max_elong:
@@ -372,7 +422,7 @@ def _make_profile_table():
 _PROFILE_TAB = _make_profile_table()
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _profile_jac(x0, n, u, s, scr):
     """Pixel-integrated unit Gaussian g, dg/du, dg/ds at pixels x0 .. x0+n-1 into rows 2, 3, 4 of scr."""
     phi = u - x0
@@ -398,7 +448,7 @@ def _profile_jac(x0, n, u, s, scr):
         scr[4, i] = -(scr[6, i + 1] * scr[7, i + 1] - scr[6, i] * scr[7, i]) * rs
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _fit_profile(pr, x0, n, u0, var0, gain, scr):
     """Weighted Gauss-Newton fit of A * pixel-integrated Gaussian(u, s) to a 1-D profile.
 
@@ -408,20 +458,20 @@ def _fit_profile(pr, x0, n, u0, var0, gain, scr):
     """
     u = u0
     s = PROFILE_S0
-    _profile_jac(x0, n, u, s, scr)
-    num = 0.0
-    den = 0.0
-    for i in range(n):
-        g = scr[2, i]
-        num += g * scr[pr, i]
-        den += g * g
-    if not num > 0.0:
-        return u0
-    A = num / den
+    A = 0.0
     rg = 1.0 / gain
     for it in range(MARGINAL_ITERS):
-        if it > 0:
-            _profile_jac(x0, n, u, s, scr)
+        _profile_jac(x0, n, u, s, scr)  # one call site: inlined once
+        if it == 0:
+            num = 0.0
+            den = 0.0
+            for i in range(n):
+                g = scr[2, i]
+                num += g * scr[pr, i]
+                den += g * g
+            if not num > 0.0:
+                return u0
+            A = num / den
         # normal equations in scalars (no scratch-array traffic)
         a00 = a01 = a02 = a11 = a12 = a22 = 0.0
         b0 = b1 = b2 = 0.0
@@ -463,7 +513,7 @@ def _fit_profile(pr, x0, n, u0, var0, gain, scr):
     return u
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
     """Position from Gauss-Newton fits to the row and column sums of the raw 7x7 block.
 
@@ -535,30 +585,39 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
                 scr[1, j] += val
                 bsum += _bg_at(bg, y0 + j, x0 + i)
         bmean = bsum / (nx * ny)
-    u = _fit_profile(0, x0, nx, u0, ny * (read_var + bmean / gain), gain, scr)
-    v = _fit_profile(1, y0, ny, v0, nx * (read_var + bmean / gain), gain, scr)
+    # the column sums (u), then the row sums (v), through one call site (inlined once)
+    u = u0
+    v = v0
+    for ax in range(2):
+        if ax == 0:
+            z0, nz, c0, var0 = x0, nx, u0, ny * (read_var + bmean / gain)
+        else:
+            z0, nz, c0, var0 = y0, ny, v0, nx * (read_var + bmean / gain)
+        c = _fit_profile(ax, z0, nz, c0, var0, gain, scr)
+        if ax == 0:
+            u = c
+        else:
+            v = c
     return u, v
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, blk, f, a, scr, H, W):
     """Subpixel position of the maximum (yc, xc); ``blk`` its 3x3 block of 16 B."""
     for j in range(3):
         for i in range(3):
             f[j, i] = blk[j, i] / 16.0 - bgc
-    if estimator == EST_PARABOLOID:
-        dx, dy = _paraboloid(f)
-    else:
+    if estimator == EST_PARABOLOID or estimator == EST_GAUSS2D:
         if estimator == EST_GAUSS2D:
             for j in range(3):
                 for i in range(3):
                     f[j, i] = math.log(f[j, i] if f[j, i] > LOG_FLOOR else LOG_FLOOR)
-            dx, dy = _paraboloid(f)
-        else:  # only the centre row and column are used: 5 logarithms
-            for j, i in ((1, 0), (1, 1), (1, 2), (0, 1), (2, 1)):
-                f[j, i] = math.log(f[j, i] if f[j, i] > LOG_FLOOR else LOG_FLOOR)
-            dx = _logpar(f[1, 0], f[1, 1], f[1, 2])
-            dy = _logpar(f[0, 1], f[1, 1], f[2, 1])
+        dx, dy = _paraboloid(f)  # one call site
+    else:  # only the centre row and column are used: 5 logarithms
+        for j, i in ((1, 0), (1, 1), (1, 2), (0, 1), (2, 1)):
+            f[j, i] = math.log(f[j, i] if f[j, i] > LOG_FLOOR else LOG_FLOOR)
+        dx = _logpar(f[1, 0], f[1, 1], f[1, 2])
+        dy = _logpar(f[0, 1], f[1, 1], f[2, 1])
     dx = _clampoff(dx)
     dy = _clampoff(dy)
     u = xc + dx
