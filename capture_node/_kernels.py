@@ -16,7 +16,9 @@ and not below their two row neighbours) are listed without a branch per pixel; w
 background the threshold test is one exact integer comparison.  The rest of the frame is read once
 and never blurred.  The per-dot helpers index their scratch arrays in 2-D instead of taking row
 views (numba reference-counts every view with atomics: they were most of the per-dot time); the scan
-helpers are inlined.
+helpers are inlined, and so are the per-dot helpers that take arrays (shape test, refinement, gauss
+fits) into ``_finish``, each at one call site: a called numba function increfs and decrefs its array
+arguments with atomics on every call.
 
 Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
 deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
