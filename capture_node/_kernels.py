@@ -134,47 +134,31 @@ def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
     c16 = blk[1, 1]
     wmin = 1e30
     wmax = 0.0
-    if 3 <= yc < H - 3 and 3 <= xc < W - 3 and max_r >= 2:
-        for d in range(4):
-            if d == 0:
-                dy, dx, step = 0, 1, 1.0
-            elif d == 1:
-                dy, dx, step = 1, 0, 1.0
-            elif d == 2:
-                dy, dx, step = 1, 1, math.sqrt(2.0)
-            else:
-                dy, dx, step = 1, -1, math.sqrt(2.0)
-            na = blk[1 + dy, 1 + dx]
-            nb = blk[1 - dy, 1 - dx]
+    inner = 3 <= yc < H - 3 and 3 <= xc < W - 3 and max_r >= 2
+    for d in range(4):
+        if d == 0:
+            dy, dx, step = 0, 1, 1.0
+        elif d == 1:
+            dy, dx, step = 1, 0, 1.0
+        elif d == 2:
+            dy, dx, step = 1, 1, math.sqrt(2.0)
+        else:
+            dy, dx, step = 1, -1, math.sqrt(2.0)
+        na = blk[1 + dy, 1 + dx]
+        nb = blk[1 - dy, 1 - dx]
+        ha = hb = -1.0
+        if inner:
             ha = _hw2(c16, na, float(_blur_in(img, yc + 2 * dy, xc + 2 * dx)), half16)
-            if ha < 0.0:
-                ha = _half_width(img, yc, xc, dy, dx, half16, max_r, c16, na, H, W)
             hb = _hw2(c16, nb, float(_blur_in(img, yc - 2 * dy, xc - 2 * dx)), half16)
-            if hb < 0.0:
-                hb = _half_width(img, yc, xc, -dy, -dx, half16, max_r, c16, nb, H, W)
-            w = step * (ha + hb)
-            if w < wmin:
-                wmin = w
-            if w > wmax:
-                wmax = w
-    else:
-        for d in range(4):
-            if d == 0:
-                dy, dx, step = 0, 1, 1.0
-            elif d == 1:
-                dy, dx, step = 1, 0, 1.0
-            elif d == 2:
-                dy, dx, step = 1, 1, math.sqrt(2.0)
-            else:
-                dy, dx, step = 1, -1, math.sqrt(2.0)
-            w = step * (_half_width(img, yc, xc, dy, dx, half16, max_r, c16,
-                                    blk[1 + dy, 1 + dx], H, W)
-                        + _half_width(img, yc, xc, -dy, -dx, half16, max_r, c16,
-                                      blk[1 - dy, 1 - dx], H, W))
-            if w < wmin:
-                wmin = w
-            if w > wmax:
-                wmax = w
+        if ha < 0.0:
+            ha = _half_width(img, yc, xc, dy, dx, half16, max_r, c16, na, H, W)
+        if hb < 0.0:
+            hb = _half_width(img, yc, xc, -dy, -dx, half16, max_r, c16, nb, H, W)
+        w = step * (ha + hb)
+        if w < wmin:
+            wmin = w
+        if w > wmax:
+            wmax = w
     if wmax > max_width:
         return False
     if wmin <= 0.0 or wmax / wmin > max_elong:
