@@ -16,8 +16,8 @@ hand->sent with that path's CPU time, and capture->receive percentiles measured 
 subscriber.
 The nodes run as deploy/capture-node@.service runs them (``--realtime 10``: SCHED_FIFO, set by
 each node after its start-up) unless ``--no-realtime`` (normal priority, the soaks before
-2026-12-17 evening).  The load average is sampled every 10 s.  Prints a final table; ``--json`` writes the summary and
-a PNG beside it (latency histograms and per-minute p99).
+2026-12-17 evening).  The load average is sampled every 10 s.  Prints a final table; ``--json``
+writes the summary and a PNG beside it (latency histograms and per-minute p99).
 """
 from __future__ import annotations
 
