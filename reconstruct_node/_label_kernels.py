@@ -250,34 +250,18 @@ def new_label_costs(xyz, lab, mirror, n, s1, s2, floor, min_samples, partners):
     D = pair_dist(xyz)
     kn, new, pos = _labelled(lab, M)
     used = pos >= 0
-    K, U = kn.shape[0], new.shape[0]
-    F = 0
-    for L in range(M):
-        if not used[L]:
-            F += 1
-    free = np.empty(F, np.int64)
-    F = 0
-    for L in range(M):
-        if not used[L]:
-            free[F] = L
-            F += 1
-    cost = np.full((U, F), np.inf)
+    free = np.flatnonzero(~used)
+    K, U, F = kn.shape[0], new.shape[0], free.shape[0]
+    # one query_costs batch: each free label against every new point, no exclusion
+    c = np.full((F, U), np.inf)
     bor = np.zeros(F, np.bool_)
-    S, Mu, B, cols, order, ex = _query_scratch(K)
     if U and K:
+        pts = np.empty((F, U), np.int64)
         for j in range(F):
-            c = _gather1(free[j], lab, kn, ex, mirror, n, s1, s2, floor, min_samples,
-                         S, Mu, B, cols)
-            if c == 0:
-                continue
-            npk = _pick(S, c, partners, order)
-            for u in range(U):
-                cost[u, j] = _cost_at(D, new[u], kn, Mu, S, cols, order, npk)
-            b = False
-            for i in range(npk):
-                if B[order[i]]:
-                    b = True
-            bor[j] = b
+            pts[j, :] = new
+        query_costs(D, pts, free, kn, lab, np.zeros((F, K), np.bool_), mirror, n, s1, s2,
+                    floor, min_samples, partners, c, bor)
+    cost = c.T.copy()
     fin = np.empty((U, F))
     for u in range(U):
         for j in range(F):
