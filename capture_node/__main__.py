@@ -9,15 +9,15 @@ source is exhausted; ``dropped``, ``rejected`` = bad frames, ``errors``; extra k
 config.  SIGINT/SIGTERM stop it cleanly.
 
 The per-frame work is :func:`capture_node.pipeline.step`; this module is the poll loop around it.
-The loop keeps the time from a frame's capture (its ``t_ns``) to the end of its ``zmq`` send
-short: housekeeping (status, garbage collection, the detector's periodic background estimate)
-runs after the send (a live node's background estimate half a period after the frame's
-capture, in the quiet part of the period: ``UPKEEP_AT``), the collector does not scan the
-start-up objects (``gc.freeze``), sleeps to a paced frame's due time have a 1 us timer slack, and the node can ask for a short scheduler
-slice (``--sched-slice-us``, off by default) or, with the privilege (CAP_SYS_NICE or an
-RLIMIT_RTPRIO, e.g. the deploy unit's ``LimitRTPRIO``), SCHED_FIFO (``--realtime``, the deployed
-mode).  ``--latency-log`` keeps every frame's capture->publish time (the soak,
-:mod:`capture_node.soak`, reads it).
+The loop keeps the time from a frame's capture (its ``t_ns``) to the end of its ``zmq`` send short:
+housekeeping (status, garbage collection, the detector's periodic background estimate) runs after
+the send (a live node's background estimate half a period after the frame's capture, in the quiet
+part of the period: ``UPKEEP_AT``), the collector does not scan the start-up objects
+(``gc.freeze``), sleeps to a paced frame's due time have a 1 us timer slack, and the node can ask
+for a short scheduler slice (``--sched-slice-us``, off by default) or, with the privilege
+(CAP_SYS_NICE or an RLIMIT_RTPRIO, e.g. the deploy unit's ``LimitRTPRIO``), SCHED_FIFO
+(``--realtime``, the deployed mode).  ``--latency-log`` keeps every frame's capture->publish time
+(the soak, :mod:`capture_node.soak`, reads it).
 """
 from __future__ import annotations
 
