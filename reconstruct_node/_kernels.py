@@ -62,12 +62,19 @@ def _undistort_rays(uv_px, fx, fy, cx, cy, dist, R, iterations):
     return xy, d
 
 
+def undistort_args(cam) -> tuple:
+    """The camera's arguments of :func:`_undistort_rays` after the pixels: fx, fy, cx, cy,
+    the distortion (5,) and R (3, 3), as the kernel's types (a caller stepping every frame
+    takes them once)."""
+    return (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
+            np.ascontiguousarray(np.asarray(cam.dist, float)),
+            np.ascontiguousarray(cam.R, dtype=np.float64))
+
+
 def undistort_rays(cam, uv_px: np.ndarray, iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """Normalized undistorted coordinates (N, 2) and world unit rays (N, 3) of pixels (N, 2)."""
     uv = np.ascontiguousarray(np.asarray(uv_px, float).reshape(-1, 2))
-    return _undistort_rays(uv, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
-                           np.ascontiguousarray(np.asarray(cam.dist, float)),
-                           np.ascontiguousarray(cam.R, dtype=np.float64), int(iterations))
+    return _undistort_rays(uv, *undistort_args(cam), int(iterations))
 
 
 def undistort_rays_ref(cam, uv_px: np.ndarray, iterations: int = 5

@@ -27,10 +27,10 @@ from common.conventions import MARKERS
 from common.messages import MAX_MARKERS, MAX_STR, SCHEMA_VERSION, encode, topic
 
 from . import _live_kernels as lk
-from ._kernels import _undistort_rays
+from ._kernels import _undistort_rays, undistort_args
 from .correspond import Grouper, MatchRules, SegmentTable
 from .label import Labeller, LabelRules, LabelState
-from .offline import rays_of, shift_to_studio_time
+from .offline import RAY_ITERATIONS, rays_of, shift_to_studio_time
 from .segments import SegmentRules, SegmentTracker
 
 _F4, _F8, _I8 = np.dtype(np.float32), np.dtype(np.float64), np.dtype(np.int64)
@@ -244,11 +244,9 @@ class LiveReconstructor:
         self._poor = 0  # frames in a row with most points unlabelled (async_init recovery)
         self._ahead: dict[int, tuple] = {}  # camera index -> (uv, sids, xy, d), prepare()
         self._ahead_frame: int | None = None
-        # each camera's undistortion arguments, taken once like the grouper's projections
-        # (rays_of's own: its kernel's, float64 and contiguous)
-        self._ray_args = [(float(c.fx), float(c.fy), float(c.cx), float(c.cy),
-                           np.ascontiguousarray(np.asarray(c.dist, float)),
-                           np.ascontiguousarray(c.R, dtype=np.float64)) for c in self.cameras]
+        # each camera's undistortion arguments (rays_of's own), taken once like the grouper's
+        # projections
+        self._ray_args = [undistort_args(c) for c in self.cameras]
         lk.warm_up()
         if async_init:
             import multiprocessing as mp
@@ -356,7 +354,7 @@ class LiveReconstructor:
             # (the same arrays and the same arguments as the generic path below)
             uv2, finite = lk.uv_pairs(uv)
             s = self.trackers[c].step_pairs(uv2, finite)
-            xy, d = _undistort_rays(uv2, *self._ray_args[c], 5)
+            xy, d = _undistort_rays(uv2, *self._ray_args[c], RAY_ITERATIONS)
         else:
             uv = np.zeros((0, 2)) if uv is None else np.asarray(uv, float).reshape(len(uv), -1)[:, :2]
             s = self.trackers[c].step(uv)

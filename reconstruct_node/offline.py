@@ -27,6 +27,10 @@ from .correspond import FrameResult, Grouper, MatchRules, SegmentTable
 from .segments import SegmentRules, SegmentTracker
 
 
+#: Gauss-Newton iterations of the undistortion (machine precision for lens distortion)
+RAY_ITERATIONS = 5
+
+
 def rays_of(cam, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Normalized undistorted coordinates (N, 2) and world unit rays (N, 3) of pixels.
 
@@ -36,7 +40,7 @@ def rays_of(cam, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     from ._kernels import undistort_rays
 
-    return undistort_rays(cam, uv_px, iterations=5)
+    return undistort_rays(cam, uv_px, iterations=RAY_ITERATIONS)
 
 
 def shift_to_studio_time(table: SegmentTable, sids, xy, dirs, cams, dt_frames, t):
