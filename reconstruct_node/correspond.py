@@ -395,10 +395,8 @@ class Grouper:
         if b < a:
             return np.inf, np.inf, 0
         ca, cb = tab.cam[sa], tab.cam[sb]
-        pool, off = tab.pool_d, tab.off_a
-        oa, ob = int(off[sa]) - t0a, int(off[sb]) - t0b  # the windows as views of the pool
-        emax, emean = two_ray_error_stats(self.centers[ca], pool[oa + a:oa + b + 1],
-                                          self.centers[cb], pool[ob + a:ob + b + 1])
+        emax, emean = two_ray_error_stats(self.centers[ca], tab.dir_window(sa, a, b),
+                                          self.centers[cb], tab.dir_window(sb, a, b))
         return float(emax), float(emean), b - a + 1
 
     def _triangulate(self, xy: np.ndarray, mask: np.ndarray, refine: bool,
