@@ -472,13 +472,12 @@ _PARTS = _packed_parts()
 def markers_payload(fr: LiveFrame, src: str, seq: int, now_ns: int | None = None) -> bytes:
     """The ``markers`` message of a frame (SPEC §3), ``latency_ns`` = now - newest capture.
 
-    The node builds every field itself, so the generic validation (~0.1 ms a frame, most of
-    the encode) is replaced by the checks its construction leaves open — the shapes and the
-    finite unlabelled points; anything off goes through the validated :func:`encode`, which
-    raises the usual :class:`~common.messages.MessageError`.  The usual frame (float64 and
-    int64 arrays of the right shapes) takes one kernel for the wire dtypes and msgpack's
-    packer for the values between the constant parts of the map: the same bytes as
-    :func:`encode` (tested).
+    The node builds every field itself, so for the usual frame (float64 and int64 arrays of
+    the right shapes, the unlabelled points finite) the generic validation (~0.1 ms a frame,
+    most of the encode) is replaced by the checks its construction leaves open: one kernel
+    makes the wire dtypes and msgpack's packer the values between the constant parts of the
+    map, the same bytes as :func:`encode` (tested).  Anything else goes through the validated
+    :func:`encode`, which raises the usual :class:`~common.messages.MessageError`.
     """
     now = time.time_ns() if now_ns is None else now_ns
     M = len(MARKERS)
@@ -502,18 +501,12 @@ def markers_payload(fr: LiveFrame, src: str, seq: int, now_ns: int | None = None
                              P["frame"], pk(frame), P["labels"], P["xyz"], pk(x4.tobytes()),
                              P["res"], pk(r4.tobytes()), P["sup"], pk(s2.tobytes()), P["unl"],
                              pk([len(u4), 3]), P["data"], pk(u4.tobytes()), P["lat"], pk(lat)))
-    xyz = X.astype("<f4")
-    res = R.astype("<f4")
-    sup = np.clip(S, 0, 65535).astype("<u2")
-    unl = U.astype("<f4")
-    fields = dict(frame=frame, labels=list(MARKERS), xyz_m=xyz, residual_m=res,
-                  support=sup, unlabeled_m=unl, latency_ns=lat)
-    ok = (xyz.shape == (M, 3) and res.shape == (M,) and sup.shape == (M,) and unl.ndim == 2
-          and unl.shape[1] == 3 and len(unl) <= MAX_MARKERS and 0 <= t_ns < 2**63
-          and -(2**63) <= fields["frame"] < 2**63 and -(2**63) <= fields["latency_ns"] < 2**63
-          and type(src) is str and len(src) <= MAX_STR and 0 <= seq <= 2**64 - 1
-          and (not unl.size or bool(np.isfinite(unl).all())))
-    return encode("markers", src, seq, t_ns, check=not ok, **fields)
+    # anything else (other dtypes or layouts, a non-finite unlabelled point): the validated
+    # encode, which raises MessageError naming what is off
+    return encode("markers", src, seq, t_ns, frame=frame, labels=list(MARKERS),
+                  xyz_m=X.astype("<f4"), residual_m=R.astype("<f4"),
+                  support=np.clip(S, 0, 65535).astype("<u2"), unlabeled_m=U.astype("<f4"),
+                  latency_ns=lat)
 
 
 def markers_topic(studio: str) -> str:
