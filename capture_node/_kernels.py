@@ -763,8 +763,9 @@ STRIP_ROWS = 8
 
 
 @njit(cache=True, inline="always")
-def _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw):
-    """Indices of the uint64 words (8-pixel groups) holding a hot byte in rows [y0, y1).
+def _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw, slot):
+    """Indices of the uint64 words (8-pixel groups) holding a hot byte in rows [y0, y1), in
+    increasing order, into ``hotw[slot]``.
 
     The column maxima of the strip's rows go into ``acc8`` (a vectorised byte maximum, row
     after row: this is the one read of the frame), ``accw`` being its uint64 view; its words
@@ -795,34 +796,130 @@ def _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw):
     for iw in range(nw):  # a well-predicted branch (hot words are few)
         w = accw[iw]
         if ((w | ((w & M7) + KW)) & M8) != 0:
-            hotw[n] = iw
+            hotw[slot, n] = iw
             n += 1
     return n
 
 
 @njit(cache=True, inline="always")
-def _scan_row_words(words, y, KW, hotw, nhot, runs, slot):
-    """:func:`_scan_row` (word path) restricted to the strip's hot words: same runs."""
+def _merge_hot(hotw, sa, na, sb, nb, sc, nc, uw):
+    """Sorted union of the hot-word lists ``hotw[sa, :na]``, ``hotw[sb, :nb]`` and
+    ``hotw[sc, :nc]`` (each increasing) into ``uw``; returns its length."""
+    big = 1 << 62
+    i = 0
+    j = 0
+    k = 0
+    n = 0
+    while i < na or j < nb or k < nc:
+        a = hotw[sa, i] if i < na else big
+        b = hotw[sb, j] if j < nb else big
+        c = hotw[sc, k] if k < nc else big
+        m = min(a, min(b, c))
+        uw[n] = m
+        n += 1
+        i += a == m
+        j += b == m
+        k += c == m
+    return n
+
+
+@njit(cache=True, inline="always")
+def _tile_box(words, KW, wa, wb, yl, yh, rowacc):
+    """Bounding box (ymin, ymax, xmin, xmax) of the hot pixels of words [wa, wb] in rows
+    [yl, yh] (SWAR flags OR-ed down each word's column and across the words of each row);
+    ymin = -1 when there are none."""
     M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
     M8 = np.uint64(0x8080808080808080)
     GATHER = np.uint64(0x0102040810204080)
-    n = 0
-    for k in range(nhot):
-        iw = hotw[k]
-        w = words[y, iw]
-        h = (w | ((w & M7) + KW)) & M8
-        if h == 0:
-            continue
-        mb = ((h >> np.uint64(7)) * GATHER) >> np.uint64(56)
-        xa = iw * 8 + _FIRST_BIT[mb]
-        xb = iw * 8 + _LAST_BIT[mb]
-        if n > 0 and xa <= runs[slot, n - 1, 1] + 3:
-            runs[slot, n - 1, 1] = xb
-        else:
-            runs[slot, n, 0] = xa
-            runs[slot, n, 1] = xb
-            n += 1
-    return n
+    nr = yh - yl + 1
+    for q in range(nr):
+        rowacc[q] = 0
+    iw1 = -1
+    iw2 = -1
+    m1 = np.uint64(0)
+    m2 = np.uint64(0)
+    for iw in range(wa, wb + 1):
+        ca = np.uint64(0)
+        for q in range(nr):
+            w = words[yl + q, iw]
+            h = (w | ((w & M7) + KW)) & M8
+            ca |= h
+            rowacc[q] |= h
+        if ca != 0:
+            if iw1 < 0:
+                iw1 = iw
+                m1 = ca
+            iw2 = iw
+            m2 = ca
+    if iw1 < 0:
+        return -1, 0, 0, 0
+    q0 = 0
+    while rowacc[q0] == 0:
+        q0 += 1
+    q1 = nr - 1
+    while rowacc[q1] == 0:
+        q1 -= 1
+    xmin = iw1 * 8 + _FIRST_BIT[((m1 >> np.uint64(7)) * GATHER) >> np.uint64(56)]
+    xmax = iw2 * 8 + _LAST_BIT[((m2 >> np.uint64(7)) * GATHER) >> np.uint64(56)]
+    return yl + q0, yl + q1, xmin, xmax
+
+
+@njit(cache=True, inline="always")
+def _tile_blur(img, tb, vb, r0, ya, yb, xa, xb, H, W):
+    """Blurred values (16 B, edges replicated) of rows [ya - 1, yb + 1] and columns
+    [xa - 1, xb + 1] into ``tb[y - r0 + 1, x]`` (1 <= ya, yb <= H - 2, 1 <= xa, xb <= W - 2).
+
+    Separable: per row the vertical [1 2 1] sums of columns [xa - 2, xb + 2] clamped to the
+    frame go into ``vb[x + 1]`` (the two entries past the ends copy the edge column: that is the
+    edge replication, no branch in the loops), then the horizontal sums; unsigned indices (no
+    negative-index wraparound code).
+    """
+    one = np.uint64(1)
+    two = np.uint64(2)
+    ucl = np.uint64(xa - 2 if xa >= 2 else 0)
+    ucr = np.uint64(xb + 2 if xb + 2 <= W - 1 else W - 1)
+    ua = np.uint64(xa - 1)
+    ub = np.uint64(xb + 1)
+    for yy in range(ya - 1, yb + 2):
+        um = np.uint64(yy - 1 if yy > 0 else 0)
+        uy = np.uint64(yy)
+        up = np.uint64(yy + 1 if yy < H - 1 else H - 1)
+        for x in range(ucl, ucr + one):
+            vb[x + one] = np.int32(img[um, x]) + 2 * np.int32(img[uy, x]) + np.int32(img[up, x])
+        vb[ucl] = vb[ucl + one]  # column cl - 1: read only when cl = 0 (xa = 1)
+        vb[ucr + two] = vb[ucr + one]  # column cr + 1: read only when cr = W - 1 (xb = W - 2)
+        j = np.uint64(yy - r0 + 1)
+        for x in range(ua, ub + one):
+            tb[j, x] = vb[x] + 2 * vb[x + one] + vb[x + two]
+
+
+@njit(cache=True, inline="always")
+def _tile_maxima(tb, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W):
+    """Keys ``y W + x`` of the pixels of rows [ya, yb], columns [xa, xb] (blurred in ``tb`` with
+    a one-pixel ring) above ``thr16`` and not below any of their 8 neighbours, appended to
+    ``sv[nsv:]`` in raster order; returns the new count.  Listed without a branch a pixel: a
+    row's pixels against their two row neighbours first, the few left against the rows above
+    and below."""
+    one = np.uint64(1)
+    for y in range(ya, yb + 1):
+        j = np.uint64(y - r0 + 1)
+        jm = j - one
+        jp = j + one
+        nc = 0
+        for x in range(np.uint64(xa), np.uint64(xb + 1)):
+            c = tb[j, x]
+            ok = (c > thr16) & (c >= tb[j, x - one]) & (c >= tb[j, x + one])
+            cand[nc] = x
+            nc += ok
+        base = y * W
+        for k in range(nc):
+            x = np.uint64(cand[k])
+            c = tb[j, x]
+            ok = ((c >= tb[jm, x - one]) & (c >= tb[jm, x]) & (c >= tb[jm, x + one])
+                  & (c >= tb[jp, x - one]) & (c >= tb[jp, x]) & (c >= tb[jp, x + one]))
+            sv[nsv] = base + cand[k]
+            nsv += ok
+    return nsv
 
 
 @njit(cache=True)
@@ -910,17 +1007,18 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     vid = vid0
     KW = np.uint64(((127 - rt) if 0 <= rt < 127 else 0) * 0x0101010101010101)
     use_words = use_words and 0 <= rt < 127
-    maxruns = W // 2 + 2
-    runs = np.empty((3, maxruns, 2), np.int32)
-    nruns = np.zeros(3, np.int32)
-    spans = np.empty((3 * maxruns, 2), np.int32)
-    brow = np.empty((3, W), np.int32)
+    # the word path's tiles hold every pixel with a hot raw pixel (> rt) in its 3x3 block; a
+    # pixel outside them has B16 <= 16 rt, so it cannot be above thr16 when thr16 >= 16 rt (true
+    # for thr16min = floor(16 (min_bg + thr)) with rt = floor(min_bg + thr), 16 x being exact in
+    # floating point; a scalar background's thr16 is within one of thr16min: the rounding cases
+    # where it is below thr16min or 16 rt take the row path, which skips spans not above
+    # thr16min exactly as before)
+    use_words = use_words and thr16 >= thr16min and thr16 >= 16 * rt
     cand = np.empty(W, np.int64)
     stack = np.empty((MAX_PLATEAU, 2), np.int32)
     f = np.empty((3, 3))
     a3 = np.empty((3, 3))
     pend = np.empty((64, 15))  # flushed through _finish when full
-    nbv = np.empty(6, np.int64)
     blk = np.empty((3, 3))
     npend = 0
     scr = np.empty((8, 2 * MARGINAL_RADIUS + 2))
@@ -929,122 +1027,83 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     nw = W // 8 if use_words else 1
     acc8 = np.empty(8 * nw, np.uint8)
     accw = acc8.view(np.uint64)
-    hotw = np.empty(nw, np.int64)
-    nhot = 0
-    r = -1
-    while r < H:
-        r += 1
-        # scan row r (hot runs), then test the candidates of row y = r - 1
-        if r < H:
-            if use_words:
-                if r % STRIP_ROWS == 0:
-                    r1 = min(r + STRIP_ROWS, H)
-                    nhot = _strip_hot_words(img, r, r1, KW, acc8, accw, hotw)
-                    if nhot == 0 and nruns[(r + 2) % 3] == 0 and nruns[(r + 1) % 3] == 0:
-                        # a cold strip after two cold rows: rows r - 2 .. r1 - 1 have no runs,
-                        # so rows r - 1 .. r1 - 2 have no candidates
-                        nruns[0] = 0
-                        nruns[1] = 0
-                        nruns[2] = 0
-                        r = r1 - 1
-                        continue
-                nruns[r % 3] = _scan_row_words(words, r, KW, hotw, nhot, runs, r % 3)
+    if use_words:
+        # Strip t's candidates (rows [r0, r1)) are found once strip t + 1's hot words are known:
+        # a candidate needs a hot pixel in rows [r0 - 1, r1], so in a hot word of strip t - 1, t
+        # or t + 1.  Runs of adjacent words of their union are the tiles; a tile's box is its
+        # hot pixels' bounding box in rows [r0 - 1, r1] dilated by one pixel (so it holds every
+        # pixel with a hot pixel in its 3x3 block; two tiles' boxes are at least 6 columns
+        # apart).  The box and a one-pixel ring are blurred into tb (absolute columns, rows
+        # y - r0 + 1: the strip's tiles side by side), its local maxima above thr16 listed (the
+        # ring is blurred exactly, so no neighbour is assumed), and the strip's maxima then taken
+        # in raster order: the background test, plateau floods and pending dots come in the
+        # order of the row-by-row scan, with the same results.
+        nstrips = (H + STRIP_ROWS - 1) // STRIP_ROWS
+        hotw = np.empty((3, nw), np.int64)
+        nh = np.zeros(3, np.int64)
+        uw = np.empty(nw, np.int64)
+        rowacc = np.empty(STRIP_ROWS + 2, np.uint64)
+        tb = np.empty((STRIP_ROWS + 2, W), np.int32)
+        vb = np.empty(W + 2, np.int32)
+        sv = np.empty(STRIP_ROWS * W, np.int64)
+        for s in range(nstrips + 1):
+            if s < nstrips:
+                y0 = s * STRIP_ROWS
+                nh[s % 3] = _strip_hot_words(img, y0, min(y0 + STRIP_ROWS, H), KW, acc8, accw,
+                                             hotw, s % 3)
             else:
-                nruns[r % 3] = _scan_row(img[r], words, r, use_words, rt, KW, runs, r % 3, W)
-        y = r - 1
-        if y < 1 or y > H - 2:
-            continue
-        s0 = (y - 1) % 3
-        s1 = y % 3
-        s2 = (y + 1) % 3
-        n0 = nruns[s0]
-        n1 = nruns[s1]
-        n2 = nruns[s2]
-        if n0 + n1 + n2 == 0:
-            continue
-        # candidate spans: the union of the three rows' runs, dilated by one column
-        ns = 0
-        i0 = 0
-        i1 = 0
-        i2 = 0
-        while i0 < n0 or i1 < n1 or i2 < n2:
-            best = W + 10
-            which = 0
-            if i0 < n0 and runs[s0, i0, 0] < best:
-                best = runs[s0, i0, 0]
-                which = 0
-            if i1 < n1 and runs[s1, i1, 0] < best:
-                best = runs[s1, i1, 0]
-                which = 1
-            if i2 < n2 and runs[s2, i2, 0] < best:
-                best = runs[s2, i2, 0]
-                which = 2
-            if which == 0:
-                xa = runs[s0, i0, 0] - 1
-                xb = runs[s0, i0, 1] + 1
-                i0 += 1
-            elif which == 1:
-                xa = runs[s1, i1, 0] - 1
-                xb = runs[s1, i1, 1] + 1
-                i1 += 1
-            else:
-                xa = runs[s2, i2, 0] - 1
-                xb = runs[s2, i2, 1] + 1
-                i2 += 1
-            if ns > 0 and xa <= spans[ns - 1, 1] + 1:
-                if xb > spans[ns - 1, 1]:
-                    spans[ns - 1, 1] = xb
-            else:
-                spans[ns, 0] = xa
-                spans[ns, 1] = xb
-                ns += 1
-        for k in range(ns):
-            xa = max(spans[k, 0], 1)
-            xb = min(spans[k, 1], W - 2)
-            if xa > xb:
+                nh[s % 3] = 0
+            t = s - 1
+            if t < 0:
                 continue
-            # blurred span (one column more each side for the row-neighbour test); nothing above
-            # the lowest threshold -> no dot in it
-            if _B_span(img, brow, 1, y, xa - 1, xb + 1, H, W) <= thr16min:
-                continue
-            # candidates (above the threshold, not below their row neighbours), listed without
-            # a branch per pixel (those were mispredicted about half the time)
-            nc = 0
-            for ux in range(np.uint64(xa), np.uint64(xb + 1)):
-                c16 = brow[1, ux]
-                ok = (c16 > thr16) & (c16 >= brow[1, ux - one]) & (c16 >= brow[1, ux + one])
-                cand[nc] = ux
-                nc += ok
-            for kc in range(nc):
-                x = cand[kc]
-                v16 = brow[1, x]
+            sa = (t + 2) % 3  # strip t - 1 (none before strip 0: nh starts at 0)
+            sb = t % 3
+            sc = s % 3  # strip t + 1
+            if nh[sa] + nh[sb] + nh[sc] == 0:
+                continue  # no hot pixel in rows r0 - 8 .. r1 + 7
+            r0 = t * STRIP_ROWS
+            r1 = min(r0 + STRIP_ROWS, H)
+            nu = _merge_hot(hotw, sa, nh[sa], sb, nh[sb], sc, nh[sc], uw)
+            yl = max(r0 - 1, 0)
+            yh = min(r1, H - 1)
+            nsv = 0
+            g = 0
+            while g < nu:
+                wa = uw[g]
+                g += 1
+                while g < nu and uw[g] == uw[g - 1] + 1:
+                    g += 1
+                ymin, ymax, xmin, xmax = _tile_box(words, KW, wa, uw[g - 1], yl, yh, rowacc)
+                if ymin < 0:
+                    continue
+                ya = max(max(ymin - 1, r0), 1)
+                yb = min(min(ymax + 1, r1 - 1), H - 2)
+                xa = max(xmin - 1, 1)
+                xb = min(xmax + 1, W - 2)
+                if ya > yb or xa > xb:
+                    continue
+                _tile_blur(img, tb, vb, r0, ya, yb, xa, xb, H, W)
+                nsv = _tile_maxima(tb, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W)
+            # the strip's maxima in raster order (each tile's come in raster order: an insertion
+            # sort of a few keys)
+            for i in range(1, nsv):
+                key = sv[i]
+                k = i
+                while k > 0 and sv[k - 1] > key:
+                    sv[k] = sv[k - 1]
+                    k -= 1
+                sv[k] = key
+            for q in range(nsv):
+                y = sv[q] // W
+                x = sv[q] - y * W
+                j = y - r0 + 1
+                v16 = tb[j, x]
                 if not scalar_bg and not v16 / 16.0 - bg[y, x] > thr:
                     continue
-                # the other rows on demand, vertical neighbours first: on a spot's flank the
-                # neighbour towards the centre is greater, so most rows stop after one blur
-                tie = v16 == brow[1, x - 1] or v16 == brow[1, x + 1]
-                greater = False
-                for k2 in range(6):
-                    if k2 == 0:
-                        b = _blur_at(img, y - 1, x, H, W)
-                    elif k2 == 1:
-                        b = _blur_at(img, y + 1, x, H, W)
-                    elif k2 == 2:
-                        b = _blur_at(img, y - 1, x - 1, H, W)
-                    elif k2 == 3:
-                        b = _blur_at(img, y - 1, x + 1, H, W)
-                    elif k2 == 4:
-                        b = _blur_at(img, y + 1, x - 1, H, W)
-                    else:
-                        b = _blur_at(img, y + 1, x + 1, H, W)
-                    if b > v16:
-                        greater = True
-                        break
-                    nbv[k2] = b
-                    if b == v16:
-                        tie = True
-                if greater:
-                    continue
+                tie = ((v16 == tb[j, x - 1]) | (v16 == tb[j, x + 1]) | (v16 == tb[j - 1, x - 1])
+                       | (v16 == tb[j - 1, x]) | (v16 == tb[j - 1, x + 1])
+                       | (v16 == tb[j + 1, x - 1]) | (v16 == tb[j + 1, x])
+                       | (v16 == tb[j + 1, x + 1]))
                 if tie:
                     # one flood per plateau per frame; one dot, reported at its first pixel in
                     # raster order, which is the first of its pixels tested (when it is tested)
@@ -1063,8 +1122,6 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                     mx = float(x)
                 if use_mask and mask[y, x] == 0:
                     continue
-                # finish the dot after the scan (the frame is then in the L2 cache: the shape
-                # walks and the fit reach rows the scan has not read yet)
                 if npend == pend.shape[0]:
                     n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej,
                                              estimator, max_width, max_elong, read_var, gain,
@@ -1076,18 +1133,161 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                 pend[npend, 3] = n
                 pend[npend, 4] = my
                 pend[npend, 5] = mx
-                # the 3x3 block of 16 B, row by row (the shape test and the estimators start
-                # from it)
-                pend[npend, 6] = nbv[2]
-                pend[npend, 7] = nbv[0]
-                pend[npend, 8] = nbv[3]
-                pend[npend, 9] = brow[1, x - 1]
-                pend[npend, 10] = v16
-                pend[npend, 11] = brow[1, x + 1]
-                pend[npend, 12] = nbv[4]
-                pend[npend, 13] = nbv[1]
-                pend[npend, 14] = nbv[5]
+                # the 3x3 block of 16 B, row by row
+                for jj in range(3):
+                    for ii in range(3):
+                        pend[npend, 6 + 3 * jj + ii] = tb[j - 1 + jj, x - 1 + ii]
                 npend += 1
+    else:
+        maxruns = W // 2 + 2
+        runs = np.empty((3, maxruns, 2), np.int32)
+        nruns = np.zeros(3, np.int32)
+        spans = np.empty((3 * maxruns, 2), np.int32)
+        brow = np.empty((3, W), np.int32)
+        nbv = np.empty(6, np.int64)
+        r = -1
+        while r < H:
+            r += 1
+            # scan row r (hot runs), then test the candidates of row y = r - 1
+            if r < H:
+                nruns[r % 3] = _scan_row(img[r], words, r, use_words, rt, KW, runs, r % 3, W)
+            y = r - 1
+            if y < 1 or y > H - 2:
+                continue
+            s0 = (y - 1) % 3
+            s1 = y % 3
+            s2 = (y + 1) % 3
+            n0 = nruns[s0]
+            n1 = nruns[s1]
+            n2 = nruns[s2]
+            if n0 + n1 + n2 == 0:
+                continue
+            # candidate spans: the union of the three rows' runs, dilated by one column
+            ns = 0
+            i0 = 0
+            i1 = 0
+            i2 = 0
+            while i0 < n0 or i1 < n1 or i2 < n2:
+                best = W + 10
+                which = 0
+                if i0 < n0 and runs[s0, i0, 0] < best:
+                    best = runs[s0, i0, 0]
+                    which = 0
+                if i1 < n1 and runs[s1, i1, 0] < best:
+                    best = runs[s1, i1, 0]
+                    which = 1
+                if i2 < n2 and runs[s2, i2, 0] < best:
+                    best = runs[s2, i2, 0]
+                    which = 2
+                if which == 0:
+                    xa = runs[s0, i0, 0] - 1
+                    xb = runs[s0, i0, 1] + 1
+                    i0 += 1
+                elif which == 1:
+                    xa = runs[s1, i1, 0] - 1
+                    xb = runs[s1, i1, 1] + 1
+                    i1 += 1
+                else:
+                    xa = runs[s2, i2, 0] - 1
+                    xb = runs[s2, i2, 1] + 1
+                    i2 += 1
+                if ns > 0 and xa <= spans[ns - 1, 1] + 1:
+                    if xb > spans[ns - 1, 1]:
+                        spans[ns - 1, 1] = xb
+                else:
+                    spans[ns, 0] = xa
+                    spans[ns, 1] = xb
+                    ns += 1
+            for k in range(ns):
+                xa = max(spans[k, 0], 1)
+                xb = min(spans[k, 1], W - 2)
+                if xa > xb:
+                    continue
+                # blurred span (one column more each side for the row-neighbour test); nothing above
+                # the lowest threshold -> no dot in it
+                if _B_span(img, brow, 1, y, xa - 1, xb + 1, H, W) <= thr16min:
+                    continue
+                # candidates (above the threshold, not below their row neighbours), listed without
+                # a branch per pixel (those were mispredicted about half the time)
+                nc = 0
+                for ux in range(np.uint64(xa), np.uint64(xb + 1)):
+                    c16 = brow[1, ux]
+                    ok = (c16 > thr16) & (c16 >= brow[1, ux - one]) & (c16 >= brow[1, ux + one])
+                    cand[nc] = ux
+                    nc += ok
+                for kc in range(nc):
+                    x = cand[kc]
+                    v16 = brow[1, x]
+                    if not scalar_bg and not v16 / 16.0 - bg[y, x] > thr:
+                        continue
+                    # the other rows on demand, vertical neighbours first: on a spot's flank the
+                    # neighbour towards the centre is greater, so most rows stop after one blur
+                    tie = v16 == brow[1, x - 1] or v16 == brow[1, x + 1]
+                    greater = False
+                    for k2 in range(6):
+                        if k2 == 0:
+                            b = _blur_at(img, y - 1, x, H, W)
+                        elif k2 == 1:
+                            b = _blur_at(img, y + 1, x, H, W)
+                        elif k2 == 2:
+                            b = _blur_at(img, y - 1, x - 1, H, W)
+                        elif k2 == 3:
+                            b = _blur_at(img, y - 1, x + 1, H, W)
+                        elif k2 == 4:
+                            b = _blur_at(img, y + 1, x - 1, H, W)
+                        else:
+                            b = _blur_at(img, y + 1, x + 1, H, W)
+                        if b > v16:
+                            greater = True
+                            break
+                        nbv[k2] = b
+                        if b == v16:
+                            tie = True
+                    if greater:
+                        continue
+                    if tie:
+                        # one flood per plateau per frame; one dot, reported at its first pixel in
+                        # raster order, which is the first of its pixels tested (when it is tested)
+                        if visit[y, x] > vid0:
+                            continue
+                        vid += 1
+                        is_max, n, fy, fx, my, mx = _plateau(img, y, x, v16, stack, visit, vid, H, W)
+                        if n > MAX_PLATEAU:
+                            n_rej += 1  # too big (counted per MAX_PLATEAU-pixel piece)
+                            continue
+                        if not is_max or fy != y or fx != x:
+                            continue
+                    else:
+                        n = 1
+                        my = float(y)
+                        mx = float(x)
+                    if use_mask and mask[y, x] == 0:
+                        continue
+                    # finish the dot after the scan (the frame is then in the L2 cache: the shape
+                    # walks and the fit reach rows the scan has not read yet)
+                    if npend == pend.shape[0]:
+                        n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej,
+                                                 estimator, max_width, max_elong, read_var, gain,
+                                                 blk, f, a3, scr, H, W)
+                        npend = 0
+                    pend[npend, 0] = y
+                    pend[npend, 1] = x
+                    pend[npend, 2] = v16
+                    pend[npend, 3] = n
+                    pend[npend, 4] = my
+                    pend[npend, 5] = mx
+                    # the 3x3 block of 16 B, row by row (the shape test and the estimators start
+                    # from it)
+                    pend[npend, 6] = nbv[2]
+                    pend[npend, 7] = nbv[0]
+                    pend[npend, 8] = nbv[3]
+                    pend[npend, 9] = brow[1, x - 1]
+                    pend[npend, 10] = v16
+                    pend[npend, 11] = brow[1, x + 1]
+                    pend[npend, 12] = nbv[4]
+                    pend[npend, 13] = nbv[1]
+                    pend[npend, 14] = nbv[5]
+                    npend += 1
     n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width,
                              max_elong, read_var, gain, blk, f, a3, scr, H, W)
     params[8] = vid
