@@ -802,18 +802,18 @@ def _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw, slot):
 
 
 @njit(cache=True, inline="always")
-def _merge_hot(hotw, sa, na, sb, nb, sc, nc, uw):
-    """Sorted union of the hot-word lists ``hotw[sa, :na]``, ``hotw[sb, :nb]`` and
-    ``hotw[sc, :nc]`` (each increasing) into ``uw``; returns its length."""
+def _merge_hot(la, sa, na, lb, sb, nb, lc, sc, nc, uw):
+    """Sorted union of the word lists ``la[sa, :na]``, ``lb[sb, :nb]`` and ``lc[sc, :nc]``
+    (each increasing) into ``uw``; returns its length."""
     big = 1 << 62
     i = 0
     j = 0
     k = 0
     n = 0
     while i < na or j < nb or k < nc:
-        a = hotw[sa, i] if i < na else big
-        b = hotw[sb, j] if j < nb else big
-        c = hotw[sc, k] if k < nc else big
+        a = la[sa, i] if i < na else big
+        b = lb[sb, j] if j < nb else big
+        c = lc[sc, k] if k < nc else big
         m = min(a, min(b, c))
         uw[n] = m
         n += 1
@@ -821,6 +821,21 @@ def _merge_hot(hotw, sa, na, sb, nb, sc, nc, uw):
         j += b == m
         k += c == m
     return n
+
+
+@njit(cache=True, inline="always")
+def _row_hot_words(words, y, KW, hotw, sl, n, ew):
+    """The words of ``hotw[sl, :n]`` with a hot byte in row y, into ``ew[sl]``; returns their
+    number."""
+    M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+    M8 = np.uint64(0x8080808080808080)
+    m = 0
+    for k in range(n):
+        iw = hotw[sl, k]
+        w = words[y, iw]
+        ew[sl, m] = iw
+        m += ((w | ((w & M7) + KW)) & M8) != 0
+    return m
 
 
 @njit(cache=True, inline="always")
@@ -862,35 +877,6 @@ def _tile_box(words, KW, wa, wb, yl, yh, rowacc):
     xmin = iw1 * 8 + _FIRST_BIT[((m1 >> np.uint64(7)) * GATHER) >> np.uint64(56)]
     xmax = iw2 * 8 + _LAST_BIT[((m2 >> np.uint64(7)) * GATHER) >> np.uint64(56)]
     return yl + q0, yl + q1, xmin, xmax
-
-
-@njit(cache=True, inline="always")
-def _tile_blur(img, tb, vb, r0, ya, yb, xa, xb, H, W):
-    """Blurred values (16 B, edges replicated) of rows [ya - 1, yb + 1] and columns
-    [xa - 1, xb + 1] into ``tb[y - r0 + 1, x]`` (1 <= ya, yb <= H - 2, 1 <= xa, xb <= W - 2).
-
-    Separable: per row the vertical [1 2 1] sums of columns [xa - 2, xb + 2] clamped to the
-    frame go into ``vb[x + 1]`` (the two entries past the ends copy the edge column: that is the
-    edge replication, no branch in the loops), then the horizontal sums; unsigned indices (no
-    negative-index wraparound code).
-    """
-    one = np.uint64(1)
-    two = np.uint64(2)
-    ucl = np.uint64(xa - 2 if xa >= 2 else 0)
-    ucr = np.uint64(xb + 2 if xb + 2 <= W - 1 else W - 1)
-    ua = np.uint64(xa - 1)
-    ub = np.uint64(xb + 1)
-    for yy in range(ya - 1, yb + 2):
-        um = np.uint64(yy - 1 if yy > 0 else 0)
-        uy = np.uint64(yy)
-        up = np.uint64(yy + 1 if yy < H - 1 else H - 1)
-        for x in range(ucl, ucr + one):
-            vb[x + one] = np.int32(img[um, x]) + 2 * np.int32(img[uy, x]) + np.int32(img[up, x])
-        vb[ucl] = vb[ucl + one]  # column cl - 1: read only when cl = 0 (xa = 1)
-        vb[ucr + two] = vb[ucr + one]  # column cr + 1: read only when cr = W - 1 (xb = W - 2)
-        j = np.uint64(yy - r0 + 1)
-        for x in range(ua, ub + one):
-            tb[j, x] = vb[x] + 2 * vb[x + one] + vb[x + two]
 
 
 @njit(cache=True, inline="always")
@@ -1029,8 +1015,9 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     accw = acc8.view(np.uint64)
     if use_words:
         # Strip t's candidates (rows [r0, r1)) are found once strip t + 1's hot words are known:
-        # a candidate needs a hot pixel in rows [r0 - 1, r1], so in a hot word of strip t - 1, t
-        # or t + 1.  Runs of adjacent words of their union are the tiles; a tile's box is its
+        # a candidate needs a hot pixel in rows [r0 - 1, r1], so in a hot word of strip t, of
+        # strip t - 1 hot in its last row or of strip t + 1 hot in its first row.  Runs of
+        # adjacent words of their union are the tiles; a tile's box is its
         # hot pixels' bounding box in rows [r0 - 1, r1] dilated by one pixel (so it holds every
         # pixel with a hot pixel in its 3x3 block; two tiles' boxes are at least 6 columns
         # apart).  The box and a one-pixel ring are blurred into tb (absolute columns, rows
@@ -1044,26 +1031,34 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
         uw = np.empty(nw, np.int64)
         rowacc = np.empty(STRIP_ROWS + 2, np.uint64)
         tb = np.empty((STRIP_ROWS + 2, W), np.int32)
-        vb = np.empty(W + 2, np.int32)
+        fl = np.empty((3, nw), np.int64)  # a strip's hot words hot in its first row
+        ll = np.empty((3, nw), np.int64)  # ... in its last row
+        nfl = np.zeros(3, np.int64)
+        nll = np.zeros(3, np.int64)
         sv = np.empty(STRIP_ROWS * W, np.int64)
         for s in range(nstrips + 1):
             if s < nstrips:
                 y0 = s * STRIP_ROWS
-                nh[s % 3] = _strip_hot_words(img, y0, min(y0 + STRIP_ROWS, H), KW, acc8, accw,
-                                             hotw, s % 3)
+                y1 = min(y0 + STRIP_ROWS, H)
+                ns3 = _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw, s % 3)
+                nh[s % 3] = ns3
+                nfl[s % 3] = _row_hot_words(words, y0, KW, hotw, s % 3, ns3, fl)
+                nll[s % 3] = _row_hot_words(words, y1 - 1, KW, hotw, s % 3, ns3, ll)
             else:
                 nh[s % 3] = 0
+                nfl[s % 3] = 0
+                nll[s % 3] = 0
             t = s - 1
             if t < 0:
                 continue
-            sa = (t + 2) % 3  # strip t - 1 (none before strip 0: nh starts at 0)
+            sa = (t + 2) % 3  # strip t - 1 (none before strip 0: the counts start at 0)
             sb = t % 3
             sc = s % 3  # strip t + 1
-            if nh[sa] + nh[sb] + nh[sc] == 0:
-                continue  # no hot pixel in rows r0 - 8 .. r1 + 7
+            if nll[sa] + nh[sb] + nfl[sc] == 0:
+                continue  # no hot pixel in rows r0 - 1 .. r1
             r0 = t * STRIP_ROWS
             r1 = min(r0 + STRIP_ROWS, H)
-            nu = _merge_hot(hotw, sa, nh[sa], sb, nh[sb], sc, nh[sc], uw)
+            nu = _merge_hot(ll, sa, nll[sa], hotw, sb, nh[sb], fl, sc, nfl[sc], uw)
             yl = max(r0 - 1, 0)
             yh = min(r1, H - 1)
             nsv = 0
@@ -1082,7 +1077,9 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                 xb = min(xmax + 1, W - 2)
                 if ya > yb or xa > xb:
                     continue
-                _tile_blur(img, tb, vb, r0, ya, yb, xa, xb, H, W)
+                # the box and a one-pixel ring blurred, row by row
+                for yy in range(ya - 1, yb + 2):
+                    _B_span(img, tb, yy - r0 + 1, yy, xa - 1, xb + 1, H, W)
                 nsv = _tile_maxima(tb, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W)
             # the strip's maxima in raster order (each tile's come in raster order: an insertion
             # sort of a few keys)
