@@ -880,14 +880,16 @@ def _tile_box(words, KW, wa, wb, yl, yh, rowacc):
 
 
 @njit(cache=True, inline="always")
-def _tile_maxima(tb, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W):
+def _tile_maxima(tb, rmax, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W):
     """Keys ``y W + x`` of the pixels of rows [ya, yb], columns [xa, xb] (blurred in ``tb`` with
     a one-pixel ring) above ``thr16`` and not below any of their 8 neighbours, appended to
     ``sv[nsv:]`` in raster order; returns the new count.  Listed without a branch a pixel: a
     row's pixels against their two row neighbours first, the few left against the rows above
-    and below."""
+    and below; a row whose maximum ``rmax[y - r0 + 1]`` is not above thr16 is skipped."""
     one = np.uint64(1)
     for y in range(ya, yb + 1):
+        if rmax[y - r0 + 1] <= thr16:
+            continue
         j = np.uint64(y - r0 + 1)
         jm = j - one
         jp = j + one
@@ -1031,6 +1033,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
         uw = np.empty(nw, np.int64)
         rowacc = np.empty(STRIP_ROWS + 2, np.uint64)
         tb = np.empty((STRIP_ROWS + 2, W), np.int32)
+        rmax = np.empty(STRIP_ROWS + 2, np.int32)
         fl = np.empty((3, nw), np.int64)  # a strip's hot words hot in its first row
         ll = np.empty((3, nw), np.int64)  # ... in its last row
         nfl = np.zeros(3, np.int64)
@@ -1079,8 +1082,8 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                     continue
                 # the box and a one-pixel ring blurred, row by row
                 for yy in range(ya - 1, yb + 2):
-                    _B_span(img, tb, yy - r0 + 1, yy, xa - 1, xb + 1, H, W)
-                nsv = _tile_maxima(tb, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W)
+                    rmax[yy - r0 + 1] = _B_span(img, tb, yy - r0 + 1, yy, xa - 1, xb + 1, H, W)
+                nsv = _tile_maxima(tb, rmax, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W)
             # the strip's maxima in raster order (each tile's come in raster order: an insertion
             # sort of a few keys)
             for i in range(1, nsv):
