@@ -5,15 +5,18 @@ One fused pass over the frame, by strips of STRIP_ROWS rows.  A blurred value
 above the *raw* threshold ``raw_thr = floor(min(background) + threshold)``.  For uint8 frames of a
 width divisible by 8 (the word path) the column maxima of a strip's rows are taken row after row by
 a vectorised byte maximum (the one read of the frame, in address order: the memory floor) and its
-8-pixel groups holding a hot byte found with a SWAR test on uint64 words; each row of a hot strip is
-then SWAR-tested only in those words.  Other frames take the row path (each row's maximum, then a
-SWAR or per-pixel scan of the hot rows); both give the same runs of hot columns.  A cold strip after
-two cold rows is skipped whole (no per-row work).  Only the columns of hot runs (dilated by one
-pixel) in a row and its two neighbours can hold a dot: their blurred values are computed (separably:
-each column's vertical sum once, slid along the row in registers; unsigned indices, so no
-negative-index wraparound code) into a span buffer, and the span's candidates (above the threshold
-and not below their two row neighbours) are listed without a branch per pixel; with a scalar
-background the threshold test is one exact integer comparison.  The rest of the frame is read once
+8-pixel groups holding a hot byte found with a SWAR test on uint64 words.  A strip's candidates
+are then found in 2-D tiles: runs of adjacent hot words (of the strip, and of its two neighbours
+hot in their boundary row), each cut to the bounding box of its hot pixels dilated by one pixel;
+the box and a one-pixel ring are blurred once (row by row, each column's vertical sum slid along
+the row in registers; unsigned indices, so no negative-index wraparound code) into a strip-sized
+buffer, its local maxima above the threshold listed without a branch per pixel (against the two row
+neighbours, then the rows above and below), and the strip's maxima taken in raster order; a strip
+without a hot pixel in it or its boundary rows costs nothing more.  Other frames take the row path
+(each row's maximum, then a per-pixel scan of the hot rows into runs of hot columns; the runs of a
+row and its two neighbours, dilated by one pixel, are blurred as spans and their candidates' other
+neighbours blurred on demand).  With a scalar background the threshold test is one exact integer
+comparison.  The rest of the frame is read once
 and never blurred.  The per-dot helpers index their scratch arrays in 2-D instead of taking row
 views (numba reference-counts every view with atomics: they were most of the per-dot time); the scan
 helpers are inlined, and so are the per-dot helpers that take arrays (shape test, refinement, gauss
