@@ -77,28 +77,6 @@ def _bg_at(bg, y, x):
     return bg[y, x]
 
 
-@njit(cache=True)
-def _half_width(img, yc, xc, dy, dx, half16, max_r, c16, n16, H, W):
-    """Distance (in steps) from the centre to the half-maximum crossing along (dy, dx).
-
-    ``c16`` and ``n16`` are the blurred values (16 B) of the centre and of its neighbour along
-    (dy, dx) (known from the local-maximum test; the centre is not on the border).
-    """
-    if n16 < half16:
-        return (c16 - half16) / (c16 - n16)
-    prev = n16
-    for k in range(2, max_r + 1):
-        y = yc + k * dy
-        x = xc + k * dx
-        if y < 0 or y >= H or x < 0 or x >= W:
-            return float(k)  # the blob reaches the image border
-        f = float(_blur_at(img, y, x, H, W))
-        if f < half16:
-            return (k - 1) + (prev - half16) / (prev - f)
-        prev = f
-    return float(max_r + 1)
-
-
 @njit(cache=True, inline="always")
 def _blur_in(img, y, x):
     """16 B at (y, x), not on the border (no edge clamping)."""
@@ -108,34 +86,34 @@ def _blur_in(img, y, x):
     return r0 + 2 * r1 + r2
 
 
-@njit(cache=True)
-def _hw2(c16, n16, f2, half16):
-    """:func:`_half_width` when it stops by the second step (``f2`` the blurred value there, not
-    on the border); -1 when the walk goes on."""
-    if n16 < half16:
-        return (c16 - half16) / (c16 - n16)
-    if f2 < half16:
-        return 1 + (n16 - half16) / (n16 - f2)
-    return -1.0
-
-
 @njit(cache=True, inline="always")
 def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
     """Shape test of the blob whose maximum is (yc, xc); ``blk[j, i]`` the blurred values
     (16 B) of its 3x3 block.
 
-    Away from the border (3 px) the eight walks take their second step from eight blurs made
-    here without edge clamping (:func:`_hw2`); a walk that goes on, and every walk near the
-    border, runs :func:`_half_width`.  Inlined into :func:`_finish` (its one caller): no call
-    and no reference counting per dot.
+    Each of the eight walks (the directions in pairs, the diagonals' steps sqrt(2) px) gives the
+    distance in steps from the centre to the half-maximum crossing, linearly interpolated; a walk
+    that reaches the image border gives the step it stops at.  Its first step is ``blk``; away
+    from the border (3 px) the eight second steps are blurred first, without edge clamping and
+    independently of each other, and a walk that goes on continues from them.  Inlined into
+    :func:`_finish` (its one caller), the walks at one site: no call and no reference counting
+    per dot.
     """
     half16 = bg16 + 0.5 * peak16
     max_r = int(math.ceil(max_width)) + 1
     c16 = blk[1, 1]
+    inner = 3 <= yc < H - 3 and 3 <= xc < W - 3 and max_r >= 2
+    f2 = (-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0)
+    if inner:
+        f2 = (float(_blur_in(img, yc, xc + 2)), float(_blur_in(img, yc, xc - 2)),
+              float(_blur_in(img, yc + 2, xc)), float(_blur_in(img, yc - 2, xc)),
+              float(_blur_in(img, yc + 2, xc + 2)), float(_blur_in(img, yc - 2, xc - 2)),
+              float(_blur_in(img, yc + 2, xc - 2)), float(_blur_in(img, yc - 2, xc + 2)))
     wmin = 1e30
     wmax = 0.0
-    inner = 3 <= yc < H - 3 and 3 <= xc < W - 3 and max_r >= 2
-    for d in range(4):
+    ha = 0.0
+    for k8 in range(8):
+        d = k8 >> 1
         if d == 0:
             dy, dx, step = 0, 1, 1.0
         elif d == 1:
@@ -144,17 +122,41 @@ def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
             dy, dx, step = 1, 1, math.sqrt(2.0)
         else:
             dy, dx, step = 1, -1, math.sqrt(2.0)
-        na = blk[1 + dy, 1 + dx]
-        nb = blk[1 - dy, 1 - dx]
-        ha = hb = -1.0
-        if inner:
-            ha = _hw2(c16, na, float(_blur_in(img, yc + 2 * dy, xc + 2 * dx)), half16)
-            hb = _hw2(c16, nb, float(_blur_in(img, yc - 2 * dy, xc - 2 * dx)), half16)
-        if ha < 0.0:
-            ha = _half_width(img, yc, xc, dy, dx, half16, max_r, c16, na, H, W)
-        if hb < 0.0:
-            hb = _half_width(img, yc, xc, -dy, -dx, half16, max_r, c16, nb, H, W)
-        w = step * (ha + hb)
+        if k8 & 1:
+            dy = -dy
+            dx = -dx
+        n16 = blk[1 + dy, 1 + dx]
+        if n16 < half16:
+            h = (c16 - half16) / (c16 - n16)
+        else:
+            k = 2
+            prev = n16
+            if inner:
+                f = f2[k8]
+                if f < half16:
+                    h = 1 + (n16 - half16) / (n16 - f)
+                    k = -1
+                else:
+                    k = 3
+                    prev = f
+            if k > 0:
+                h = float(max_r + 1)
+                while k <= max_r:
+                    y = yc + k * dy
+                    x = xc + k * dx
+                    if y < 0 or y >= H or x < 0 or x >= W:
+                        h = float(k)  # the blob reaches the image border
+                        break
+                    f = float(_blur_at(img, y, x, H, W))
+                    if f < half16:
+                        h = (k - 1) + (prev - half16) / (prev - f)
+                        break
+                    prev = f
+                    k += 1
+        if k8 & 1 == 0:
+            ha = h
+            continue
+        w = step * (ha + h)
         if w < wmin:
             wmin = w
         if w > wmax:
@@ -571,6 +573,111 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
                 scr[1, j] += val
                 bsum += _bg_at(bg, y0 + j, x0 + i)
         bmean = bsum / (nx * ny)
+    # the common case (a full block, both starts in the profile table, one step): the two fits
+    # interleaved (their chains of divisions overlap), each with the operations of _fit_profile
+    # in their order (the same bits)
+    R1 = MARGINAL_RADIUS - 1.0
+    phu = u0 - x0
+    phv = v0 - y0
+    if MARGINAL_ITERS == 1 and nx == 7 and ny == 7 and R1 <= phu <= R1 + 2.0 and R1 <= phv <= R1 + 2.0:
+        tab = _PROFILE_TAB
+        qu = (phu - R1) * PROFILE_TAB_STEPS
+        ku = min(int(qu), 2 * PROFILE_TAB_STEPS - 1)
+        fu = qu - ku
+        fu0 = 1.0 - fu
+        qv = (phv - R1) * PROFILE_TAB_STEPS
+        kv = min(int(qv), 2 * PROFILE_TAB_STEPS - 1)
+        fv = qv - kv
+        fv0 = 1.0 - fv
+        numu = denu = numv = denv = 0.0
+        for i in range(7):  # g, dg/du, dg/ds into rows 2-4 (u) and 5-7 (v)
+            g = fu0 * tab[ku, 0, i] + fu * tab[ku + 1, 0, i]
+            scr[2, i] = g
+            scr[3, i] = fu0 * tab[ku, 1, i] + fu * tab[ku + 1, 1, i]
+            scr[4, i] = fu0 * tab[ku, 2, i] + fu * tab[ku + 1, 2, i]
+            numu += g * scr[0, i]
+            denu += g * g
+            g = fv0 * tab[kv, 0, i] + fv * tab[kv + 1, 0, i]
+            scr[5, i] = g
+            scr[6, i] = fv0 * tab[kv, 1, i] + fv * tab[kv + 1, 1, i]
+            scr[7, i] = fv0 * tab[kv, 2, i] + fv * tab[kv + 1, 2, i]
+            numv += g * scr[1, i]
+            denv += g * g
+        if numu > 0.0 and numv > 0.0:  # else the fits one by one (rare)
+            Au = numu / denu
+            Av = numv / denv
+            rg = 1.0 / gain
+            var0u = ny * (read_var + bmean / gain)
+            var0v = nx * (read_var + bmean / gain)
+            a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+            e00 = e01 = e02 = e11 = e12 = e22 = h0 = h1 = h2 = 0.0
+            for i in range(7):
+                g = scr[2, i]
+                m = Au * g
+                w = 1.0 / (var0u + (m if m > 0.0 else 0.0) * rg)
+                r = scr[0, i] - m
+                j0 = Au * scr[3, i]
+                j2 = Au * scr[4, i]
+                wj0 = w * j0
+                wj1 = w * g
+                wj2 = w * j2
+                a00 += wj0 * j0
+                a01 += wj0 * g
+                a02 += wj0 * j2
+                a11 += wj1 * g
+                a12 += wj1 * j2
+                a22 += wj2 * j2
+                b0 += wj0 * r
+                b1 += wj1 * r
+                b2 += wj2 * r
+                g = scr[5, i]
+                m = Av * g
+                w = 1.0 / (var0v + (m if m > 0.0 else 0.0) * rg)
+                r = scr[1, i] - m
+                j0 = Av * scr[6, i]
+                j2 = Av * scr[7, i]
+                wj0 = w * j0
+                wj1 = w * g
+                wj2 = w * j2
+                e00 += wj0 * j0
+                e01 += wj0 * g
+                e02 += wj0 * j2
+                e11 += wj1 * g
+                e12 += wj1 * j2
+                e22 += wj2 * j2
+                h0 += wj0 * r
+                h1 += wj1 * r
+                h2 += wj2 * r
+            # Cramer's rule, as in _fit_profile
+            u = u0
+            c00 = a11 * a22 - a12 * a12
+            c01 = a01 * a22 - a12 * a02
+            c02 = a01 * a12 - a11 * a02
+            det = a00 * c00 - a01 * c01 + a02 * c02
+            if abs(det) > 1e-300:
+                d0 = (b0 * c00 - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a12 - a11 * b2)) / det
+                d1 = (a00 * (b1 * a22 - a12 * b2) - b0 * c01 + a02 * (a01 * b2 - b1 * a02)) / det
+                d2 = (a00 * (a11 * b2 - b1 * a12) - a01 * (a01 * b2 - b1 * a02) + b0 * c02) / det
+                u = u0 + d0
+                A = Au + d1
+                s = PROFILE_S0 + d2
+                if not (abs(u - u0) < 1.0 and A > 0.0 and 0.3 < s < 5.0):
+                    u = u0
+            v = v0
+            c00 = e11 * e22 - e12 * e12
+            c01 = e01 * e22 - e12 * e02
+            c02 = e01 * e12 - e11 * e02
+            det = e00 * c00 - e01 * c01 + e02 * c02
+            if abs(det) > 1e-300:
+                d0 = (h0 * c00 - e01 * (h1 * e22 - e12 * h2) + e02 * (h1 * e12 - e11 * h2)) / det
+                d1 = (e00 * (h1 * e22 - e12 * h2) - h0 * c01 + e02 * (e01 * h2 - h1 * e02)) / det
+                d2 = (e00 * (e11 * h2 - h1 * e12) - e01 * (e01 * h2 - h1 * e02) + h0 * c02) / det
+                v = v0 + d0
+                A = Av + d1
+                s = PROFILE_S0 + d2
+                if not (abs(v - v0) < 1.0 and A > 0.0 and 0.3 < s < 5.0):
+                    v = v0
+            return u, v
     # the column sums (u), then the row sums (v), through one call site (inlined once)
     u = u0
     v = v0
