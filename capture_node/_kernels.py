@@ -88,8 +88,8 @@ def _blur_in(img, y, x):
 
 @njit(cache=True, inline="always")
 def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
-    """Shape test of the blob whose maximum is (yc, xc); ``blk[j, i]`` the blurred values
-    (16 B) of its 3x3 block.
+    """Shape test of the blob whose maximum is (yc, xc); ``blk[3 j + i]`` (a tuple: no reference
+    counting) the blurred values (16 B) of its 3x3 block.
 
     Each of the eight walks (the directions in pairs, the diagonals' steps sqrt(2) px) gives the
     distance in steps from the centre to the half-maximum crossing, linearly interpolated; a walk
@@ -101,7 +101,7 @@ def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
     """
     half16 = bg16 + 0.5 * peak16
     max_r = int(math.ceil(max_width)) + 1
-    c16 = blk[1, 1]
+    c16 = blk[4]
     inner = 3 <= yc < H - 3 and 3 <= xc < W - 3 and max_r >= 2
     f2 = (-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0)
     if inner:
@@ -125,7 +125,7 @@ def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
         if k8 & 1:
             dy = -dy
             dx = -dx
-        n16 = blk[1 + dy, 1 + dx]
+        n16 = blk[4 + 3 * dy + dx]
         if n16 < half16:
             h = (c16 - half16) / (c16 - n16)
         else:
@@ -502,7 +502,7 @@ def _fit_profile(pr, x0, n, u0, var0, gain, scr):
 
 
 @njit(cache=True, inline="always")
-def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
+def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, scr, H, W):
     """Position from Gauss-Newton fits to the row and column sums of the raw 7x7 block.
 
     The marginal sums of a separable spot are 1-D pixel-integrated Gaussians and carry almost
@@ -695,11 +695,12 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, a, scr, H, W):
 
 
 @njit(cache=True, inline="always")
-def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, blk, f, a, scr, H, W):
-    """Subpixel position of the maximum (yc, xc); ``blk`` its 3x3 block of 16 B."""
+def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, blk, f, scr, H, W):
+    """Subpixel position of the maximum (yc, xc); ``blk`` its 3x3 block of 16 B (a tuple, row by
+    row)."""
     for j in range(3):
         for i in range(3):
-            f[j, i] = blk[j, i] / 16.0 - bgc
+            f[j, i] = blk[3 * j + i] / 16.0 - bgc
     if estimator == EST_PARABOLOID or estimator == EST_GAUSS2D:
         if estimator == EST_GAUSS2D:
             for j in range(3):
@@ -716,10 +717,10 @@ def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, blk, f, a, scr, H, 
     u = xc + dx
     v = yc + dy
     if estimator == EST_PRECISE:
-        peak = blk[1, 1] / 16.0 - bgc
+        peak = blk[4] / 16.0 - bgc
         u, v = _precise_fit(img, bg, yc, xc, u, v, peak, read_var, gain, H, W)
     elif estimator == EST_GAUSS:
-        u, v = _marginal_fit(img, bg, yc, xc, u, v, read_var, gain, a, scr, H, W)
+        u, v = _marginal_fit(img, bg, yc, xc, u, v, read_var, gain, scr, H, W)
     return u, v
 
 
@@ -943,17 +944,17 @@ def _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width, max
         x = int(pend[i, 1])
         v16 = pend[i, 2]
         n = int(pend[i, 3])
-        for j in range(3):
-            for q in range(3):
-                blk[j, q] = pend[i, 6 + 3 * j + q]
-        bgc = _bg_at(bg, y, x)
+        # the 3x3 block as a tuple and the background inline: no array passed to an inlined
+        # helper that need not be (numba reference-counts each one with atomics)
+        b9 = (pend[i, 6], pend[i, 7], pend[i, 8], pend[i, 9], pend[i, 10], pend[i, 11],
+              pend[i, 12], pend[i, 13], pend[i, 14])
+        bgc = bg[0, 0] if bg.shape[0] == 1 else bg[y, x]
         peak = v16 / 16.0 - bgc
-        if not _shape_ok(img, y, x, bgc * 16.0, peak * 16.0, max_width, max_elong, blk, H, W):
+        if not _shape_ok(img, y, x, bgc * 16.0, peak * 16.0, max_width, max_elong, b9, H, W):
             n_rej += 1
             continue
         if n <= PLATEAU_REFINE_MAX:
-            u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, blk, f, a3, scr, H,
-                           W)
+            u, v = _refine(img, bg, y, x, bgc, estimator, read_var, gain, b9, f, scr, H, W)
         else:
             u, v = pend[i, 5], pend[i, 4]
         if n_found < K:
