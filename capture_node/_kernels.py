@@ -18,7 +18,10 @@ and never blurred.  The per-dot helpers index their scratch arrays in 2-D instea
 views (numba reference-counts every view with atomics: they were most of the per-dot time); the scan
 helpers are inlined, and so are the per-dot helpers that take arrays (shape test, refinement, gauss
 fits) into ``_finish``, each at one call site: a called numba function increfs and decrefs its array
-arguments with atomics on every call.
+arguments with atomics on every call (an inlined one too, once per dot, when its body branches: the
+3x3 block goes to the shape test and the estimators as a tuple).  The shape test's eight walks run
+at one site from their second steps, blurred first; the ``gauss`` column and row fits of a full
+block are interleaved (their divisions overlap), with the same operations as one by one.
 
 Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
 deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
@@ -96,8 +99,7 @@ def _shape_ok(img, yc, xc, bg16, peak16, max_width, max_elong, blk, H, W):
     that reaches the image border gives the step it stops at.  Its first step is ``blk``; away
     from the border (3 px) the eight second steps are blurred first, without edge clamping and
     independently of each other, and a walk that goes on continues from them.  Inlined into
-    :func:`_finish` (its one caller), the walks at one site: no call and no reference counting
-    per dot.
+    :func:`_finish` (its one caller), the walks at one site: no call per dot.
     """
     half16 = bg16 + 0.5 * peak16
     max_r = int(math.ceil(max_width)) + 1
@@ -579,7 +581,8 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, scr, H, W):
     R1 = MARGINAL_RADIUS - 1.0
     phu = u0 - x0
     phv = v0 - y0
-    if MARGINAL_ITERS == 1 and nx == 7 and ny == 7 and R1 <= phu <= R1 + 2.0 and R1 <= phv <= R1 + 2.0:
+    if (MARGINAL_ITERS == 1 and nx == 7 and ny == 7 and R1 <= phu <= R1 + 2.0
+            and R1 <= phv <= R1 + 2.0):
         tab = _PROFILE_TAB
         qu = (phu - R1) * PROFILE_TAB_STEPS
         ku = min(int(qu), 2 * PROFILE_TAB_STEPS - 1)
@@ -937,7 +940,8 @@ def _scan_row_words(words, y, KW, hotw, nhot, runs, slot):
 def _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width, max_elong,
             read_var, gain, blk, f, a3, scr, H, W):
     """Shape test and subpixel refinement of the pending maxima (rows y, x, v16, n, my, mx and
-    the 3x3 block of 16 B, row by row, from the local-maximum test)."""
+    the 3x3 block of 16 B, row by row, from the local-maximum test).  ``blk`` and ``a3`` are not
+    used (the block goes to the helpers as a tuple)."""
     K = out.shape[0]
     for i in range(npend):
         y = int(pend[i, 0])
