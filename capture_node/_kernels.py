@@ -21,7 +21,9 @@ fits) into ``_finish``, each at one call site: a called numba function increfs a
 arguments with atomics on every call (an inlined one too, once per dot, when its body branches: the
 3x3 block goes to the shape test and the estimators as a tuple).  The shape test's eight walks run
 at one site from their second steps, blurred first; the ``gauss`` column and row fits of a full
-block are interleaved (their divisions overlap), with the same operations as one by one.
+block are interleaved (their divisions overlap), with the same operations as one by one, in a
+called leaf (``_joint_fit``: float arguments and the scratch array, so it is compiled once, not
+once per frame dtype).
 
 Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
 deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
@@ -503,6 +505,115 @@ def _fit_profile(pr, x0, n, u0, var0, gain, scr):
     return u
 
 
+@njit(cache=True)
+def _joint_fit(scr, u0, v0, phu, phv, var0u, var0v, gain):
+    """The column and row fits of :func:`_marginal_fit` for a full block whose starts are in the
+    profile table (``phu``, ``phv`` from the block's first pixel), interleaved (their chains of
+    divisions overlap), each with the operations of :func:`_fit_profile` in its order (the same
+    bits); a leaf of float arguments and one scratch array, so it is compiled once, not once per
+    frame dtype.  Returns (ok, u, v); ok False when an amplitude start is not positive (then the
+    fits are made one by one).
+    """
+    R1 = MARGINAL_RADIUS - 1.0
+    tab = _PROFILE_TAB
+    qu = (phu - R1) * PROFILE_TAB_STEPS
+    ku = min(int(qu), 2 * PROFILE_TAB_STEPS - 1)
+    fu = qu - ku
+    fu0 = 1.0 - fu
+    qv = (phv - R1) * PROFILE_TAB_STEPS
+    kv = min(int(qv), 2 * PROFILE_TAB_STEPS - 1)
+    fv = qv - kv
+    fv0 = 1.0 - fv
+    numu = denu = numv = denv = 0.0
+    for i in range(7):  # g, dg/du, dg/ds into rows 2-4 (u) and 5-7 (v)
+        g = fu0 * tab[ku, 0, i] + fu * tab[ku + 1, 0, i]
+        scr[2, i] = g
+        scr[3, i] = fu0 * tab[ku, 1, i] + fu * tab[ku + 1, 1, i]
+        scr[4, i] = fu0 * tab[ku, 2, i] + fu * tab[ku + 1, 2, i]
+        numu += g * scr[0, i]
+        denu += g * g
+        g = fv0 * tab[kv, 0, i] + fv * tab[kv + 1, 0, i]
+        scr[5, i] = g
+        scr[6, i] = fv0 * tab[kv, 1, i] + fv * tab[kv + 1, 1, i]
+        scr[7, i] = fv0 * tab[kv, 2, i] + fv * tab[kv + 1, 2, i]
+        numv += g * scr[1, i]
+        denv += g * g
+    if numu > 0.0 and numv > 0.0:  # else the fits one by one (rare)
+        Au = numu / denu
+        Av = numv / denv
+        rg = 1.0 / gain
+        a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+        e00 = e01 = e02 = e11 = e12 = e22 = h0 = h1 = h2 = 0.0
+        for i in range(7):
+            g = scr[2, i]
+            m = Au * g
+            w = 1.0 / (var0u + (m if m > 0.0 else 0.0) * rg)
+            r = scr[0, i] - m
+            j0 = Au * scr[3, i]
+            j2 = Au * scr[4, i]
+            wj0 = w * j0
+            wj1 = w * g
+            wj2 = w * j2
+            a00 += wj0 * j0
+            a01 += wj0 * g
+            a02 += wj0 * j2
+            a11 += wj1 * g
+            a12 += wj1 * j2
+            a22 += wj2 * j2
+            b0 += wj0 * r
+            b1 += wj1 * r
+            b2 += wj2 * r
+            g = scr[5, i]
+            m = Av * g
+            w = 1.0 / (var0v + (m if m > 0.0 else 0.0) * rg)
+            r = scr[1, i] - m
+            j0 = Av * scr[6, i]
+            j2 = Av * scr[7, i]
+            wj0 = w * j0
+            wj1 = w * g
+            wj2 = w * j2
+            e00 += wj0 * j0
+            e01 += wj0 * g
+            e02 += wj0 * j2
+            e11 += wj1 * g
+            e12 += wj1 * j2
+            e22 += wj2 * j2
+            h0 += wj0 * r
+            h1 += wj1 * r
+            h2 += wj2 * r
+        # Cramer's rule, as in _fit_profile
+        u = u0
+        c00 = a11 * a22 - a12 * a12
+        c01 = a01 * a22 - a12 * a02
+        c02 = a01 * a12 - a11 * a02
+        det = a00 * c00 - a01 * c01 + a02 * c02
+        if abs(det) > 1e-300:
+            d0 = (b0 * c00 - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a12 - a11 * b2)) / det
+            d1 = (a00 * (b1 * a22 - a12 * b2) - b0 * c01 + a02 * (a01 * b2 - b1 * a02)) / det
+            d2 = (a00 * (a11 * b2 - b1 * a12) - a01 * (a01 * b2 - b1 * a02) + b0 * c02) / det
+            u = u0 + d0
+            A = Au + d1
+            s = PROFILE_S0 + d2
+            if not (abs(u - u0) < 1.0 and A > 0.0 and 0.3 < s < 5.0):
+                u = u0
+        v = v0
+        c00 = e11 * e22 - e12 * e12
+        c01 = e01 * e22 - e12 * e02
+        c02 = e01 * e12 - e11 * e02
+        det = e00 * c00 - e01 * c01 + e02 * c02
+        if abs(det) > 1e-300:
+            d0 = (h0 * c00 - e01 * (h1 * e22 - e12 * h2) + e02 * (h1 * e12 - e11 * h2)) / det
+            d1 = (e00 * (h1 * e22 - e12 * h2) - h0 * c01 + e02 * (e01 * h2 - h1 * e02)) / det
+            d2 = (e00 * (e11 * h2 - h1 * e12) - e01 * (e01 * h2 - h1 * e02) + h0 * c02) / det
+            v = v0 + d0
+            A = Av + d1
+            s = PROFILE_S0 + d2
+            if not (abs(v - v0) < 1.0 and A > 0.0 and 0.3 < s < 5.0):
+                v = v0
+        return True, u, v
+    return False, u0, v0
+
+
 @njit(cache=True, inline="always")
 def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, scr, H, W):
     """Position from Gauss-Newton fits to the row and column sums of the raw 7x7 block.
@@ -576,110 +687,15 @@ def _marginal_fit(img, bg, yc, xc, u0, v0, read_var, gain, scr, H, W):
                 bsum += _bg_at(bg, y0 + j, x0 + i)
         bmean = bsum / (nx * ny)
     # the common case (a full block, both starts in the profile table, one step): the two fits
-    # interleaved (their chains of divisions overlap), each with the operations of _fit_profile
-    # in their order (the same bits)
+    # interleaved by _joint_fit
     R1 = MARGINAL_RADIUS - 1.0
     phu = u0 - x0
     phv = v0 - y0
     if (MARGINAL_ITERS == 1 and nx == 7 and ny == 7 and R1 <= phu <= R1 + 2.0
             and R1 <= phv <= R1 + 2.0):
-        tab = _PROFILE_TAB
-        qu = (phu - R1) * PROFILE_TAB_STEPS
-        ku = min(int(qu), 2 * PROFILE_TAB_STEPS - 1)
-        fu = qu - ku
-        fu0 = 1.0 - fu
-        qv = (phv - R1) * PROFILE_TAB_STEPS
-        kv = min(int(qv), 2 * PROFILE_TAB_STEPS - 1)
-        fv = qv - kv
-        fv0 = 1.0 - fv
-        numu = denu = numv = denv = 0.0
-        for i in range(7):  # g, dg/du, dg/ds into rows 2-4 (u) and 5-7 (v)
-            g = fu0 * tab[ku, 0, i] + fu * tab[ku + 1, 0, i]
-            scr[2, i] = g
-            scr[3, i] = fu0 * tab[ku, 1, i] + fu * tab[ku + 1, 1, i]
-            scr[4, i] = fu0 * tab[ku, 2, i] + fu * tab[ku + 1, 2, i]
-            numu += g * scr[0, i]
-            denu += g * g
-            g = fv0 * tab[kv, 0, i] + fv * tab[kv + 1, 0, i]
-            scr[5, i] = g
-            scr[6, i] = fv0 * tab[kv, 1, i] + fv * tab[kv + 1, 1, i]
-            scr[7, i] = fv0 * tab[kv, 2, i] + fv * tab[kv + 1, 2, i]
-            numv += g * scr[1, i]
-            denv += g * g
-        if numu > 0.0 and numv > 0.0:  # else the fits one by one (rare)
-            Au = numu / denu
-            Av = numv / denv
-            rg = 1.0 / gain
-            var0u = ny * (read_var + bmean / gain)
-            var0v = nx * (read_var + bmean / gain)
-            a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
-            e00 = e01 = e02 = e11 = e12 = e22 = h0 = h1 = h2 = 0.0
-            for i in range(7):
-                g = scr[2, i]
-                m = Au * g
-                w = 1.0 / (var0u + (m if m > 0.0 else 0.0) * rg)
-                r = scr[0, i] - m
-                j0 = Au * scr[3, i]
-                j2 = Au * scr[4, i]
-                wj0 = w * j0
-                wj1 = w * g
-                wj2 = w * j2
-                a00 += wj0 * j0
-                a01 += wj0 * g
-                a02 += wj0 * j2
-                a11 += wj1 * g
-                a12 += wj1 * j2
-                a22 += wj2 * j2
-                b0 += wj0 * r
-                b1 += wj1 * r
-                b2 += wj2 * r
-                g = scr[5, i]
-                m = Av * g
-                w = 1.0 / (var0v + (m if m > 0.0 else 0.0) * rg)
-                r = scr[1, i] - m
-                j0 = Av * scr[6, i]
-                j2 = Av * scr[7, i]
-                wj0 = w * j0
-                wj1 = w * g
-                wj2 = w * j2
-                e00 += wj0 * j0
-                e01 += wj0 * g
-                e02 += wj0 * j2
-                e11 += wj1 * g
-                e12 += wj1 * j2
-                e22 += wj2 * j2
-                h0 += wj0 * r
-                h1 += wj1 * r
-                h2 += wj2 * r
-            # Cramer's rule, as in _fit_profile
-            u = u0
-            c00 = a11 * a22 - a12 * a12
-            c01 = a01 * a22 - a12 * a02
-            c02 = a01 * a12 - a11 * a02
-            det = a00 * c00 - a01 * c01 + a02 * c02
-            if abs(det) > 1e-300:
-                d0 = (b0 * c00 - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a12 - a11 * b2)) / det
-                d1 = (a00 * (b1 * a22 - a12 * b2) - b0 * c01 + a02 * (a01 * b2 - b1 * a02)) / det
-                d2 = (a00 * (a11 * b2 - b1 * a12) - a01 * (a01 * b2 - b1 * a02) + b0 * c02) / det
-                u = u0 + d0
-                A = Au + d1
-                s = PROFILE_S0 + d2
-                if not (abs(u - u0) < 1.0 and A > 0.0 and 0.3 < s < 5.0):
-                    u = u0
-            v = v0
-            c00 = e11 * e22 - e12 * e12
-            c01 = e01 * e22 - e12 * e02
-            c02 = e01 * e12 - e11 * e02
-            det = e00 * c00 - e01 * c01 + e02 * c02
-            if abs(det) > 1e-300:
-                d0 = (h0 * c00 - e01 * (h1 * e22 - e12 * h2) + e02 * (h1 * e12 - e11 * h2)) / det
-                d1 = (e00 * (h1 * e22 - e12 * h2) - h0 * c01 + e02 * (e01 * h2 - h1 * e02)) / det
-                d2 = (e00 * (e11 * h2 - h1 * e12) - e01 * (e01 * h2 - h1 * e02) + h0 * c02) / det
-                v = v0 + d0
-                A = Av + d1
-                s = PROFILE_S0 + d2
-                if not (abs(v - v0) < 1.0 and A > 0.0 and 0.3 < s < 5.0):
-                    v = v0
+        ok, u, v = _joint_fit(scr, u0, v0, phu, phv, ny * (read_var + bmean / gain),
+                              nx * (read_var + bmean / gain), gain)
+        if ok:
             return u, v
     # the column sums (u), then the row sums (v), through one call site (inlined once)
     u = u0
