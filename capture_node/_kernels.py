@@ -45,7 +45,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import overload
 
 EST_PARABOLOID, EST_LOGPARABOLA, EST_GAUSS2D, EST_PRECISE, EST_GAUSS = 0, 1, 2, 3, 4
 MARGINAL_RADIUS = 3
@@ -832,59 +833,26 @@ def _B_span(img, brow, sl, r, xa, xb, H, W):
 
 
 @njit(cache=True)
-def _scan_row(row, words, y, use_words, rt, KW, runs, slot, W):
-    """Runs [xa, xb] of hot columns (> rt) of row y into runs[slot]; returns their number.
+def _scan_row(row, rt, runs, slot, W):
+    """Runs [xa, xb] of hot columns (> rt) of row y into runs[slot]; returns their number (the
+    row path).
 
     Hot pixels closer than 3 columns share a run (their dilated candidate spans touch anyway).
     """
     m = row[0]
-    for x in range(W):  # from 0, not 1: an aligned, vectorised reduction (the memory floor)
+    for x in range(W):  # from 0, not 1: an aligned, vectorised reduction
         m = max(m, row[x])
     if m <= rt:
         return 0
-    M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
-    M8 = np.uint64(0x8080808080808080)
-    GATHER = np.uint64(0x0102040810204080)
     n = 0
-    ng = (W + 7) // 8
-    for ib in range(0, ng, 8):
-        ie = min(ib + 8, ng)
-        if use_words:
-            # SWAR: a byte b of w exceeds rt iff its high bit is set or (b & 0x7f) + 127 - rt
-            # carries into it (no carry crosses a byte: both terms are <= 127).  OR-reduced over
-            # blocks of 8 words (64 pixels) without branches, so that it vectorises.
-            acc = np.uint64(0)
-            for iw in range(ib, ie):
-                w = words[y, iw]
-                acc |= (w | ((w & M7) + KW)) & M8
-            if acc == 0:
-                continue
-        for iw in range(ib, ie):
-            if use_words:
-                w = words[y, iw]
-                h = (w | ((w & M7) + KW)) & M8
-                if h == 0:
-                    continue
-                # gather the 8 hot flags into one byte; first/last hot byte from tables (no
-                # per-pixel branches)
-                mb = ((h >> np.uint64(7)) * GATHER) >> np.uint64(56)
-                xa = iw * 8 + _FIRST_BIT[mb]
-                xb = iw * 8 + _LAST_BIT[mb]
-                if n > 0 and xa <= runs[slot, n - 1, 1] + 3:
-                    runs[slot, n - 1, 1] = xb
-                else:
-                    runs[slot, n, 0] = xa
-                    runs[slot, n, 1] = xb
-                    n += 1
-                continue
-            for x in range(iw * 8, min(iw * 8 + 8, W)):
-                if row[x] > rt:
-                    if n > 0 and x <= runs[slot, n - 1, 1] + 3:
-                        runs[slot, n - 1, 1] = x
-                    else:
-                        runs[slot, n, 0] = x
-                        runs[slot, n, 1] = x
-                        n += 1
+    for x in range(W):
+        if row[x] > rt:
+            if n > 0 and x <= runs[slot, n - 1, 1] + 3:
+                runs[slot, n - 1, 1] = x
+            else:
+                runs[slot, n, 0] = x
+                runs[slot, n, 1] = x
+                n += 1
     return n
 
 
@@ -1081,7 +1049,8 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     Parameters
     ----------
     img : (H, W) uint8 or uint16, C-contiguous
-    words : (H, W // 8) uint64 view of a uint8 ``img`` (used when ``use_words``)
+    words : (H, W // 8) uint64 view of a uint8 ``img`` (used when ``use_words``), or None (other
+        dtypes: the word path is then left out of the compiled code)
     bg : (H, W) or (1, 1) float64 background in DN
     mask : (H, W) uint8, 0 = ignore; used when ``use_mask``
     params : float64 [thr, raw_thr, estimator, max_width, max_elong, read_var, gain, max_dots,
@@ -1146,130 +1115,134 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     nw = W // 8 if use_words else 1
     acc8 = np.empty(8 * nw, np.uint8)
     accw = acc8.view(np.uint64)
-    if use_words:
-        # Strip t's candidates (rows [r0, r1)) are found once strip t + 1's hot words are known:
-        # a candidate needs a hot pixel in rows [r0 - 1, r1], so in a hot word of strip t, of
-        # strip t - 1 hot in its last row or of strip t + 1 hot in its first row.  Runs of
-        # adjacent words of their union are the tiles; a tile's box is its
-        # hot pixels' bounding box in rows [r0 - 1, r1] dilated by one pixel (so it holds every
-        # pixel with a hot pixel in its 3x3 block; two tiles' boxes are at least 6 columns
-        # apart).  The box and a one-pixel ring are blurred into tb (absolute columns, rows
-        # y - r0 + 1: the strip's tiles side by side), its local maxima above thr16 listed (the
-        # ring is blurred exactly, so no neighbour is assumed), and the strip's maxima then taken
-        # in raster order: the background test, plateau floods and pending dots come in the
-        # order of the row-by-row scan, with the same results.
-        nstrips = (H + STRIP_ROWS - 1) // STRIP_ROWS
-        hotw = np.empty((3, nw), np.int64)
-        nh = np.zeros(3, np.int64)
-        uw = np.empty(nw, np.int64)
-        rowacc = np.empty(STRIP_ROWS + 2, np.uint64)
-        tb = np.empty((STRIP_ROWS + 2, W), np.int32)
-        rmax = np.empty(STRIP_ROWS + 2, np.int32)
-        fl = np.empty((3, nw), np.int64)  # a strip's hot words hot in its first row
-        ll = np.empty((3, nw), np.int64)  # ... in its last row
-        nfl = np.zeros(3, np.int64)
-        nll = np.zeros(3, np.int64)
-        sv = np.empty(STRIP_ROWS * W, np.int64)
-        for s in range(nstrips + 1):
-            if s < nstrips:
-                y0 = s * STRIP_ROWS
-                y1 = min(y0 + STRIP_ROWS, H)
-                ns3 = _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw, s % 3)
-                nh[s % 3] = ns3
-                nfl[s % 3] = _row_hot_words(words, y0, KW, hotw, s % 3, ns3, fl)
-                nll[s % 3] = _row_hot_words(words, y1 - 1, KW, hotw, s % 3, ns3, ll)
-            else:
-                nh[s % 3] = 0
-                nfl[s % 3] = 0
-                nll[s % 3] = 0
-            t = s - 1
-            if t < 0:
-                continue
-            sa = (t + 2) % 3  # strip t - 1 (none before strip 0: the counts start at 0)
-            sb = t % 3
-            sc = s % 3  # strip t + 1
-            if nll[sa] + nh[sb] + nfl[sc] == 0:
-                continue  # no hot pixel in rows r0 - 1 .. r1
-            r0 = t * STRIP_ROWS
-            r1 = min(r0 + STRIP_ROWS, H)
-            nu = _merge_hot(ll, sa, nll[sa], hotw, sb, nh[sb], fl, sc, nfl[sc], uw)
-            yl = max(r0 - 1, 0)
-            yh = min(r1, H - 1)
-            nsv = 0
-            g = 0
-            while g < nu:
-                wa = uw[g]
-                g += 1
-                while g < nu and uw[g] == uw[g - 1] + 1:
-                    g += 1
-                ymin, ymax, xmin, xmax = _tile_box(words, KW, wa, uw[g - 1], yl, yh, rowacc)
-                if ymin < 0:
-                    continue
-                ya = max(max(ymin - 1, r0), 1)
-                yb = min(min(ymax + 1, r1 - 1), H - 2)
-                xa = max(xmin - 1, 1)
-                xb = min(xmax + 1, W - 2)
-                if ya > yb or xa > xb:
-                    continue
-                # the box and a one-pixel ring blurred, row by row
-                for yy in range(ya - 1, yb + 2):
-                    rmax[yy - r0 + 1] = _B_span(img, tb, yy - r0 + 1, yy, xa - 1, xb + 1, H, W)
-                nsv = _tile_maxima(tb, rmax, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W)
-            # the strip's maxima in raster order (each tile's come in raster order: an insertion
-            # sort of a few keys)
-            for i in range(1, nsv):
-                key = sv[i]
-                k = i
-                while k > 0 and sv[k - 1] > key:
-                    sv[k] = sv[k - 1]
-                    k -= 1
-                sv[k] = key
-            for q in range(nsv):
-                y = sv[q] // W
-                x = sv[q] - y * W
-                j = y - r0 + 1
-                v16 = tb[j, x]
-                if not scalar_bg and not v16 / 16.0 - bg[y, x] > thr:
-                    continue
-                tie = ((v16 == tb[j, x - 1]) | (v16 == tb[j, x + 1]) | (v16 == tb[j - 1, x - 1])
-                       | (v16 == tb[j - 1, x]) | (v16 == tb[j - 1, x + 1])
-                       | (v16 == tb[j + 1, x - 1]) | (v16 == tb[j + 1, x])
-                       | (v16 == tb[j + 1, x + 1]))
-                if tie:
-                    # one flood per plateau per frame; one dot, reported at its first pixel in
-                    # raster order, which is the first of its pixels tested (when it is tested)
-                    if visit[y, x] > vid0:
-                        continue
-                    vid += 1
-                    is_max, n, fy, fx, my, mx = _plateau(img, y, x, v16, stack, visit, vid, H, W)
-                    if n > MAX_PLATEAU:
-                        n_rej += 1  # too big (counted per MAX_PLATEAU-pixel piece)
-                        continue
-                    if not is_max or fy != y or fx != x:
-                        continue
+    done = False
+    if words is not None:  # (None for frames other than uint8: then not even compiled)
+        if use_words:
+            # Strip t's candidates (rows [r0, r1)) are found once strip t + 1's hot words are
+            # known: a candidate needs a hot pixel in rows [r0 - 1, r1], so in a hot word of
+            # strip t, of strip t - 1 hot in its last row or of strip t + 1 hot in its first
+            # row.  Runs of adjacent words of their union are the tiles; a tile's box is its hot
+            # pixels' bounding box in rows [r0 - 1, r1] dilated by one pixel (so it holds every
+            # pixel with a hot pixel in its 3x3 block; two tiles' boxes are at least 6 columns
+            # apart).  The box and a one-pixel ring are blurred into tb (absolute columns, rows
+            # y - r0 + 1: the strip's tiles side by side), its local maxima above thr16 listed
+            # (the ring is blurred exactly, so no neighbour is assumed), and the strip's maxima
+            # then taken in raster order: the background test, plateau floods and pending dots
+            # come in the order of the row-by-row scan, with the same results.
+            nstrips = (H + STRIP_ROWS - 1) // STRIP_ROWS
+            hotw = np.empty((3, nw), np.int64)
+            nh = np.zeros(3, np.int64)
+            uw = np.empty(nw, np.int64)
+            rowacc = np.empty(STRIP_ROWS + 2, np.uint64)
+            tb = np.empty((STRIP_ROWS + 2, W), np.int32)
+            rmax = np.empty(STRIP_ROWS + 2, np.int32)
+            fl = np.empty((3, nw), np.int64)  # a strip's hot words hot in its first row
+            ll = np.empty((3, nw), np.int64)  # ... in its last row
+            nfl = np.zeros(3, np.int64)
+            nll = np.zeros(3, np.int64)
+            sv = np.empty(STRIP_ROWS * W, np.int64)
+            for s in range(nstrips + 1):
+                if s < nstrips:
+                    y0 = s * STRIP_ROWS
+                    y1 = min(y0 + STRIP_ROWS, H)
+                    ns3 = _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw, s % 3)
+                    nh[s % 3] = ns3
+                    nfl[s % 3] = _row_hot_words(words, y0, KW, hotw, s % 3, ns3, fl)
+                    nll[s % 3] = _row_hot_words(words, y1 - 1, KW, hotw, s % 3, ns3, ll)
                 else:
-                    n = 1
-                    my = float(y)
-                    mx = float(x)
-                if use_mask and mask[y, x] == 0:
+                    nh[s % 3] = 0
+                    nfl[s % 3] = 0
+                    nll[s % 3] = 0
+                t = s - 1
+                if t < 0:
                     continue
-                if npend == pend.shape[0]:
-                    n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej,
-                                             estimator, max_width, max_elong, read_var, gain,
-                                             blk, f, a3, scr, H, W)
-                    npend = 0
-                pend[npend, 0] = y
-                pend[npend, 1] = x
-                pend[npend, 2] = v16
-                pend[npend, 3] = n
-                pend[npend, 4] = my
-                pend[npend, 5] = mx
-                # the 3x3 block of 16 B, row by row
-                for jj in range(3):
-                    for ii in range(3):
-                        pend[npend, 6 + 3 * jj + ii] = tb[j - 1 + jj, x - 1 + ii]
-                npend += 1
-    else:
+                sa = (t + 2) % 3  # strip t - 1 (none before strip 0: the counts start at 0)
+                sb = t % 3
+                sc = s % 3  # strip t + 1
+                if nll[sa] + nh[sb] + nfl[sc] == 0:
+                    continue  # no hot pixel in rows r0 - 1 .. r1
+                r0 = t * STRIP_ROWS
+                r1 = min(r0 + STRIP_ROWS, H)
+                nu = _merge_hot(ll, sa, nll[sa], hotw, sb, nh[sb], fl, sc, nfl[sc], uw)
+                yl = max(r0 - 1, 0)
+                yh = min(r1, H - 1)
+                nsv = 0
+                g = 0
+                while g < nu:
+                    wa = uw[g]
+                    g += 1
+                    while g < nu and uw[g] == uw[g - 1] + 1:
+                        g += 1
+                    ymin, ymax, xmin, xmax = _tile_box(words, KW, wa, uw[g - 1], yl, yh, rowacc)
+                    if ymin < 0:
+                        continue
+                    ya = max(max(ymin - 1, r0), 1)
+                    yb = min(min(ymax + 1, r1 - 1), H - 2)
+                    xa = max(xmin - 1, 1)
+                    xb = min(xmax + 1, W - 2)
+                    if ya > yb or xa > xb:
+                        continue
+                    # the box and a one-pixel ring blurred, row by row
+                    for yy in range(ya - 1, yb + 2):
+                        rmax[yy - r0 + 1] = _B_span(img, tb, yy - r0 + 1, yy, xa - 1, xb + 1, H, W)
+                    nsv = _tile_maxima(tb, rmax, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W)
+                # the strip's maxima in raster order (each tile's come in raster order: an insertion
+                # sort of a few keys)
+                for i in range(1, nsv):
+                    key = sv[i]
+                    k = i
+                    while k > 0 and sv[k - 1] > key:
+                        sv[k] = sv[k - 1]
+                        k -= 1
+                    sv[k] = key
+                for q in range(nsv):
+                    y = sv[q] // W
+                    x = sv[q] - y * W
+                    j = y - r0 + 1
+                    v16 = tb[j, x]
+                    if not scalar_bg and not v16 / 16.0 - bg[y, x] > thr:
+                        continue
+                    tie = ((v16 == tb[j, x - 1]) | (v16 == tb[j, x + 1]) | (v16 == tb[j - 1, x - 1])
+                           | (v16 == tb[j - 1, x]) | (v16 == tb[j - 1, x + 1])
+                           | (v16 == tb[j + 1, x - 1]) | (v16 == tb[j + 1, x])
+                           | (v16 == tb[j + 1, x + 1]))
+                    if tie:
+                        # one flood per plateau per frame; one dot, reported at its first pixel in
+                        # raster order, which is the first of its pixels tested (when it is tested)
+                        if visit[y, x] > vid0:
+                            continue
+                        vid += 1
+                        is_max, n, fy, fx, my, mx = _plateau(img, y, x, v16, stack, visit,
+                                                             vid, H, W)
+                        if n > MAX_PLATEAU:
+                            n_rej += 1  # too big (counted per MAX_PLATEAU-pixel piece)
+                            continue
+                        if not is_max or fy != y or fx != x:
+                            continue
+                    else:
+                        n = 1
+                        my = float(y)
+                        mx = float(x)
+                    if use_mask and mask[y, x] == 0:
+                        continue
+                    if npend == pend.shape[0]:
+                        n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej,
+                                                 estimator, max_width, max_elong, read_var, gain,
+                                                 blk, f, a3, scr, H, W)
+                        npend = 0
+                    pend[npend, 0] = y
+                    pend[npend, 1] = x
+                    pend[npend, 2] = v16
+                    pend[npend, 3] = n
+                    pend[npend, 4] = my
+                    pend[npend, 5] = mx
+                    # the 3x3 block of 16 B, row by row
+                    for jj in range(3):
+                        for ii in range(3):
+                            pend[npend, 6 + 3 * jj + ii] = tb[j - 1 + jj, x - 1 + ii]
+                    npend += 1
+            done = True
+    if not done:
         maxruns = W // 2 + 2
         runs = np.empty((3, maxruns, 2), np.int32)
         nruns = np.zeros(3, np.int32)
@@ -1281,7 +1254,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
             r += 1
             # scan row r (hot runs), then test the candidates of row y = r - 1
             if r < H:
-                nruns[r % 3] = _scan_row(img[r], words, r, use_words, rt, KW, runs, r % 3, W)
+                nruns[r % 3] = _scan_row(img[r], rt, runs, r % 3, W)
             y = r - 1
             if y < 1 or y > H - 2:
                 continue
@@ -1478,6 +1451,31 @@ def _brightest(out, n, k):
     return keep
 
 
+def _frame_words(img, use_words):
+    """The (H, W // 8) uint64 view of a uint8 frame when ``use_words``, else 8 of its bytes as a
+    (1, 1) word array (not read); None for other frame dtypes."""
+    if img.dtype != np.uint8:
+        return None
+    if use_words:
+        return img.view(np.uint64)
+    return img.reshape(-1)[:8].view(np.uint64).reshape(1, 1)
+
+
+@overload(_frame_words)
+def _frame_words_nb(img, use_words):
+    """:func:`_frame_words` chosen by the frame's type when numba compiles its caller: for a
+    uint16 frame ``words`` is None, so :func:`detect_frame`'s word path is pruned, not compiled."""
+    if img.dtype != types.uint8:
+        return lambda img, use_words: None
+
+    def impl(img, use_words):
+        if use_words:
+            return img.view(np.uint64)
+        return img.reshape(-1)[:8].view(np.uint64).reshape(1, 1)
+
+    return impl
+
+
 @njit(cache=True)
 def detect_select(img, bg, mask, params, visit, out, dots):
     """:func:`detect_frame`, then the ``max_dots`` brightest in raster order into ``dots``
@@ -1497,10 +1495,7 @@ def detect_select(img, bg, mask, params, visit, out, dots):
     max_dots = int(params[7])
     use_words = params[11] != 0.0 and img.itemsize == 1
     use_mask = params[12] != 0.0
-    if use_words:
-        words = img.view(np.uint64)
-    else:  # not read: 8 bytes of the frame as a (1, 1) word array of the same type
-        words = img.reshape(-1)[:8 // img.itemsize].view(np.uint64).reshape(1, 1)
+    words = _frame_words(img, use_words)
     n, rej, _ = detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out)
     stored = min(n, out.shape[0])
     # rows are found in raster order; (hand-written sorts here: numba's np.sort / np.argsort
