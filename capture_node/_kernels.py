@@ -798,6 +798,37 @@ def _plateau(img, y0, x0, v16, stack, visit, vid, H, W):
 
 
 @njit(cache=True, inline="always")
+def _plateau_dot(img, y, x, v16, stack, visit, vid, vid0, H, W):
+    """A maximum (y, x) with a neighbour of equal blurred value ``v16``: flood its plateau once
+    per frame (``visit`` stamps above ``vid0`` are this frame's) and keep one dot, at its first
+    pixel in raster order, which is the first of its pixels tested (when it is tested).
+
+    Returns (ok, n, my, mx, vid): ok 1 a dot of n pixels with centroid (my, mx), 0 not a dot
+    here, 2 a plateau too big (more than MAX_PLATEAU pixels); vid the last flood id used.
+    """
+    if visit[y, x] > vid0:
+        return 0, 0, 0.0, 0.0, vid
+    vid += 1
+    is_max, n, fy, fx, my, mx = _plateau(img, y, x, v16, stack, visit, vid, H, W)
+    if n > MAX_PLATEAU:
+        return 2, n, my, mx, vid
+    if not is_max or fy != y or fx != x:
+        return 0, n, my, mx, vid
+    return 1, n, my, mx, vid
+
+
+@njit(cache=True, inline="always")
+def _pend_head(pend, i, y, x, v16, n, my, mx):
+    """Columns 0-5 of pending dot i: y, x, v16, plateau size, centroid y and x."""
+    pend[i, 0] = y
+    pend[i, 1] = x
+    pend[i, 2] = v16
+    pend[i, 3] = n
+    pend[i, 4] = my
+    pend[i, 5] = mx
+
+
+@njit(cache=True, inline="always")
 def _B_span(img, brow, sl, r, xa, xb, H, W):
     """Blurred row r, columns [xa, xb] (edges replicated), into row ``sl`` of ``brow``; returns
     their maximum.
@@ -1010,10 +1041,10 @@ def _tile_maxima(tb, rmax, r0, ya, yb, xa, xb, thr16, cand, sv, nsv, W):
 
 @njit(cache=True)
 def _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width, max_elong,
-            read_var, gain, blk, f, a3, scr, H, W):
+            read_var, gain, f, scr, H, W):
     """Shape test and subpixel refinement of the pending maxima (rows y, x, v16, n, my, mx and
-    the 3x3 block of 16 B, row by row, from the local-maximum test).  ``blk`` and ``a3`` are not
-    used (the block goes to the helpers as a tuple)."""
+    the 3x3 block of 16 B, row by row, from the local-maximum test; the block goes to the
+    helpers as a tuple)."""
     K = out.shape[0]
     for i in range(npend):
         y = int(pend[i, 0])
@@ -1105,9 +1136,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     cand = np.empty(W, np.int64)
     stack = np.empty((MAX_PLATEAU, 2), np.int32)
     f = np.empty((3, 3))
-    a3 = np.empty((3, 3))
     pend = np.empty((64, 15))  # flushed through _finish when full
-    blk = np.empty((3, 3))
     npend = 0
     scr = np.empty((8, 2 * MARGINAL_RADIUS + 2))
     n_found = 0
@@ -1206,18 +1235,12 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                            | (v16 == tb[j - 1, x]) | (v16 == tb[j - 1, x + 1])
                            | (v16 == tb[j + 1, x - 1]) | (v16 == tb[j + 1, x])
                            | (v16 == tb[j + 1, x + 1]))
-                    if tie:
-                        # one flood per plateau per frame; one dot, reported at its first pixel in
-                        # raster order, which is the first of its pixels tested (when it is tested)
-                        if visit[y, x] > vid0:
-                            continue
-                        vid += 1
-                        is_max, n, fy, fx, my, mx = _plateau(img, y, x, v16, stack, visit,
-                                                             vid, H, W)
-                        if n > MAX_PLATEAU:
+                    if tie:  # a plateau: one flood per frame, one dot at its first pixel
+                        ok, n, my, mx, vid = _plateau_dot(img, y, x, v16, stack, visit, vid,
+                                                          vid0, H, W)
+                        if ok == 2:
                             n_rej += 1  # too big (counted per MAX_PLATEAU-pixel piece)
-                            continue
-                        if not is_max or fy != y or fx != x:
+                        if ok != 1:
                             continue
                     else:
                         n = 1
@@ -1228,14 +1251,9 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                     if npend == pend.shape[0]:
                         n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej,
                                                  estimator, max_width, max_elong, read_var, gain,
-                                                 blk, f, a3, scr, H, W)
+                                                 f, scr, H, W)
                         npend = 0
-                    pend[npend, 0] = y
-                    pend[npend, 1] = x
-                    pend[npend, 2] = v16
-                    pend[npend, 3] = n
-                    pend[npend, 4] = my
-                    pend[npend, 5] = mx
+                    _pend_head(pend, npend, y, x, v16, n, my, mx)
                     # the 3x3 block of 16 B, row by row
                     for jj in range(3):
                         for ii in range(3):
@@ -1349,17 +1367,12 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                             tie = True
                     if greater:
                         continue
-                    if tie:
-                        # one flood per plateau per frame; one dot, reported at its first pixel in
-                        # raster order, which is the first of its pixels tested (when it is tested)
-                        if visit[y, x] > vid0:
-                            continue
-                        vid += 1
-                        is_max, n, fy, fx, my, mx = _plateau(img, y, x, v16, stack, visit, vid, H, W)
-                        if n > MAX_PLATEAU:
+                    if tie:  # a plateau: one flood per frame, one dot at its first pixel
+                        ok, n, my, mx, vid = _plateau_dot(img, y, x, v16, stack, visit, vid,
+                                                          vid0, H, W)
+                        if ok == 2:
                             n_rej += 1  # too big (counted per MAX_PLATEAU-pixel piece)
-                            continue
-                        if not is_max or fy != y or fx != x:
+                        if ok != 1:
                             continue
                     else:
                         n = 1
@@ -1372,14 +1385,9 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                     if npend == pend.shape[0]:
                         n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej,
                                                  estimator, max_width, max_elong, read_var, gain,
-                                                 blk, f, a3, scr, H, W)
+                                                 f, scr, H, W)
                         npend = 0
-                    pend[npend, 0] = y
-                    pend[npend, 1] = x
-                    pend[npend, 2] = v16
-                    pend[npend, 3] = n
-                    pend[npend, 4] = my
-                    pend[npend, 5] = mx
+                    _pend_head(pend, npend, y, x, v16, n, my, mx)
                     # the 3x3 block of 16 B, row by row (the shape test and the estimators start
                     # from it)
                     pend[npend, 6] = nbv[2]
@@ -1393,7 +1401,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                     pend[npend, 14] = nbv[5]
                     npend += 1
     n_found, n_rej = _finish(img, bg, pend, npend, out, n_found, n_rej, estimator, max_width,
-                             max_elong, read_var, gain, blk, f, a3, scr, H, W)
+                             max_elong, read_var, gain, f, scr, H, W)
     params[8] = vid
     return n_found, n_rej, vid
 
