@@ -892,13 +892,14 @@ STRIP_ROWS = 8
 
 
 @njit(cache=True, inline="always")
-def _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw, slot):
+def _strip_hot_words(img, y0, y1, rt, KW, acc8, accw, hotw, slot):
     """Indices of the uint64 words (8-pixel groups) holding a hot byte in rows [y0, y1), in
     increasing order, into ``hotw[slot]``.
 
     The column maxima of the strip's rows go into ``acc8`` (a vectorised byte maximum, row
-    after row: this is the one read of the frame), ``accw`` being its uint64 view; its words
-    are SWAR-tested and the hot ones listed.  Returns their number.
+    after row: this is the one read of the frame), ``accw`` being its uint64 view; the last row's
+    loop also takes their maximum (most strips of a mocap frame are cold: nothing more to do),
+    and the words of a hot strip are SWAR-tested and the hot ones listed.  Returns their number.
     """
     M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
     M8 = np.uint64(0x8080808080808080)
@@ -910,18 +911,23 @@ def _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw, slot):
     row = img[y0]
     for x in range(W):
         acc8[x] = row[x]
-    for y in range(y0 + 1, y1):
+    for y in range(y0 + 1, y1 - 1):
         row = img[y]
         for x in range(W):
             acc8[x] = max(acc8[x], row[x])
-    nw = accw.shape[0]
-    anyh = np.uint64(0)
-    for iw in range(nw):  # vectorised OR-reduction: most strips of a mocap frame are cold
-        w = accw[iw]
-        anyh |= (w | ((w & M7) + KW)) & M8
+    # the last row (the first again in a one-row strip: the same maxima) with the maximum of the
+    # column maxima fused in: a separate OR-reduction of the SWAR flags cost more (1280x720 from
+    # DRAM, the strip pass alone: 54.8 -> 52.7 us, and 58.1 -> 54.8 us in a second run)
+    row = img[y1 - 1]
+    m = acc8[0]
+    for x in range(W):
+        v = max(acc8[x], row[x])
+        acc8[x] = v
+        m = max(m, v)
     n = 0
-    if anyh == 0:
+    if m <= rt:
         return n
+    nw = accw.shape[0]
     for iw in range(nw):  # a well-predicted branch (hot words are few)
         w = accw[iw]
         if ((w | ((w & M7) + KW)) & M8) != 0:
@@ -1174,7 +1180,7 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
                 if s < nstrips:
                     y0 = s * STRIP_ROWS
                     y1 = min(y0 + STRIP_ROWS, H)
-                    ns3 = _strip_hot_words(img, y0, y1, KW, acc8, accw, hotw, s % 3)
+                    ns3 = _strip_hot_words(img, y0, y1, rt, KW, acc8, accw, hotw, s % 3)
                     nh[s % 3] = ns3
                     nfl[s % 3] = _row_hot_words(words, y0, KW, hotw, s % 3, ns3, fl)
                     nll[s % 3] = _row_hot_words(words, y1 - 1, KW, hotw, s % 3, ns3, ll)
