@@ -62,6 +62,9 @@ PLATEAU_REFINE_MAX = 4
 #: index of the lowest / highest set bit of a byte (0 for 0)
 _FIRST_BIT = np.array([((b & -b).bit_length() - 1) if b else 0 for b in range(256)], np.int64)
 _LAST_BIT = np.array([(b.bit_length() - 1) if b else 0 for b in range(256)], np.int64)
+_M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+_M8 = np.uint64(0x8080808080808080)
+_GATHER = np.uint64(0x0102040810204080)
 
 # out columns: u, v, peak, key (y*W + x of the detection pixel)
 OUT_COLS = 4
@@ -887,6 +890,22 @@ def _scan_row(row, rt, runs, slot, W):
     return n
 
 
+@njit(cache=True, inline="always")
+def _hot_flags(w, KW):
+    """SWAR test of the 8 bytes of the uint64 ``w``: the high bit of each byte above ``rt`` set,
+    the rest 0 (``KW`` = 127 - rt in every byte, 0 <= rt < 127).  A byte b exceeds rt iff its
+    high bit is set or (b & 0x7f) + 127 - rt carries into it; no carry crosses a byte (both
+    terms are <= 127)."""
+    return (w | ((w & _M7) + KW)) & _M8
+
+
+@njit(cache=True, inline="always")
+def _flag_byte(h):
+    """The 8 high-bit flags of ``h`` gathered into one byte (bit i = byte i), for the
+    first / last hot byte tables."""
+    return ((h >> np.uint64(7)) * _GATHER) >> np.uint64(56)
+
+
 #: rows per strip of the word path's first pass
 STRIP_ROWS = 8
 
@@ -901,8 +920,6 @@ def _strip_hot_words(img, y0, y1, rt, KW, acc8, accw, hotw, slot):
     loop also takes their maximum (most strips of a mocap frame are cold: nothing more to do),
     and the words of a hot strip are SWAR-tested and the hot ones listed.  Returns their number.
     """
-    M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
-    M8 = np.uint64(0x8080808080808080)
     W = acc8.shape[0]
     # row after row (a vectorised byte maximum into acc8, which stays in the L1 cache): the
     # frame is read in address order, one stream the hardware prefetcher follows; a fused
@@ -930,7 +947,7 @@ def _strip_hot_words(img, y0, y1, rt, KW, acc8, accw, hotw, slot):
     nw = accw.shape[0]
     for iw in range(nw):  # a well-predicted branch (hot words are few)
         w = accw[iw]
-        if ((w | ((w & M7) + KW)) & M8) != 0:
+        if _hot_flags(w, KW) != 0:
             hotw[slot, n] = iw
             n += 1
     return n
@@ -962,14 +979,12 @@ def _merge_hot(la, sa, na, lb, sb, nb, lc, sc, nc, uw):
 def _row_hot_words(words, y, KW, hotw, sl, n, ew):
     """The words of ``hotw[sl, :n]`` with a hot byte in row y, into ``ew[sl]``; returns their
     number."""
-    M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
-    M8 = np.uint64(0x8080808080808080)
     m = 0
     for k in range(n):
         iw = hotw[sl, k]
         w = words[y, iw]
         ew[sl, m] = iw
-        m += ((w | ((w & M7) + KW)) & M8) != 0
+        m += _hot_flags(w, KW) != 0
     return m
 
 
@@ -978,9 +993,6 @@ def _tile_box(words, KW, wa, wb, yl, yh, rowacc):
     """Bounding box (ymin, ymax, xmin, xmax) of the hot pixels of words [wa, wb] in rows
     [yl, yh] (SWAR flags OR-ed down each word's column and across the words of each row);
     ymin = -1 when there are none."""
-    M7 = np.uint64(0x7F7F7F7F7F7F7F7F)
-    M8 = np.uint64(0x8080808080808080)
-    GATHER = np.uint64(0x0102040810204080)
     nr = yh - yl + 1
     for q in range(nr):
         rowacc[q] = 0
@@ -992,7 +1004,7 @@ def _tile_box(words, KW, wa, wb, yl, yh, rowacc):
         ca = np.uint64(0)
         for q in range(nr):
             w = words[yl + q, iw]
-            h = (w | ((w & M7) + KW)) & M8
+            h = _hot_flags(w, KW)
             ca |= h
             rowacc[q] |= h
         if ca != 0:
@@ -1009,8 +1021,8 @@ def _tile_box(words, KW, wa, wb, yl, yh, rowacc):
     q1 = nr - 1
     while rowacc[q1] == 0:
         q1 -= 1
-    xmin = iw1 * 8 + _FIRST_BIT[((m1 >> np.uint64(7)) * GATHER) >> np.uint64(56)]
-    xmax = iw2 * 8 + _LAST_BIT[((m2 >> np.uint64(7)) * GATHER) >> np.uint64(56)]
+    xmin = iw1 * 8 + _FIRST_BIT[_flag_byte(m1)]
+    xmax = iw2 * 8 + _LAST_BIT[_flag_byte(m2)]
     return yl + q0, yl + q1, xmin, xmax
 
 
