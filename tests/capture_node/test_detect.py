@@ -186,6 +186,59 @@ def test_strip_word_path_matches_reference(thr):
     assert d.last_rejected == rej
 
 
+def test_word_path_random_blobs_at_edges_and_strip_boundaries_match_reference():
+    """Word path (uint8, width % 8 == 0) on small frames with random rectangular blobs, many of
+    them wider than 16 columns, cut by the frame's edges or by strip boundaries, against the
+    reference: every tile shape (several words, the first and last columns, one-row strips)."""
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(150):
+        W = int(rng.choice([24, 32, 40, 48, 64, 96]))
+        H = int(rng.integers(9, 60))
+        img = rng.normal(8.0, 2.0, (H, W)).clip(0, 255).astype(np.uint8)
+        for _ in range(int(rng.integers(1, 8))):
+            h = int(rng.integers(1, 6))
+            w = int(rng.choice([1, 2, 3, 5, 8, 15, 17, 20, 30]))
+            y = int(rng.integers(0, H))
+            x = int(rng.choice([rng.integers(0, 4), rng.integers(W - 4, W), rng.integers(0, W)]))
+            blk = img[y:y + h, x:x + w]
+            blk[...] = np.maximum(blk, rng.integers(40, 255, blk.shape))
+        thr = float(rng.choice([6.0, 20.0, 60.0]))
+        est = str(rng.choice(["logparabola", "gauss"]))
+        kw = dict(max_dots=4096, max_width_px=40.0, max_elongation=40.0)
+        d = Detector(W, H, threshold=thr, background=8.0, estimator=est, **kw)
+        got = d.detect(img)
+        ref, over, rej = detect_reference(img, thr, 8.0, estimator=est, return_counts=True, **kw)
+        assert got.shape == ref.shape, (W, H, thr)
+        np.testing.assert_allclose(got, ref, atol=2e-4)
+        assert d.last_rejected == rej
+        checked += len(ref)
+    assert checked > 400
+    # cold pixels at exactly the raw threshold beside a few hot ones: blurred maxima at the very
+    # edge of the hot pixels' dilated bounding box, where a box one pixel short misses dots
+    rt = 28  # floor(background 8 + threshold 20)
+    edge_dots = 0
+    for _ in range(200):
+        W = int(rng.choice([24, 32, 64]))
+        H = int(rng.integers(9, 40))
+        img = np.full((H, W), 8, np.uint8)
+        for _ in range(6):
+            y, x = int(rng.integers(0, H)), int(rng.integers(0, W))
+            p = img[y:y + 5, x:x + 6]
+            u = rng.random(p.shape)
+            p[u < 0.7] = rt
+            p[u < 0.1] = rt + 1
+        kw = dict(estimator="logparabola", max_dots=4096, max_width_px=40.0, max_elongation=40.0)
+        d = Detector(W, H, threshold=20.0, background=8.0, **kw)
+        got = d.detect(img)
+        ref, over, rej = detect_reference(img, 20.0, 8.0, return_counts=True, **kw)
+        assert got.shape == ref.shape, (W, H)
+        np.testing.assert_allclose(got, ref, atol=2e-4)
+        assert d.last_rejected == rej
+        edge_dots += len(ref)
+    assert edge_dots > 200
+
+
 def test_frame_types_alternate_on_one_detector():
     """The typed entry point kept per frame dtype: uint8 / uint16, writeable / read-only frames
     (replayed frames are read-only) and non-contiguous views on one detector all match the
