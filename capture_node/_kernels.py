@@ -228,61 +228,79 @@ def _clampoff(d):
     return d
 
 
-@njit(cache=True)
-def _int_gauss(x, u, s):
-    """Integral over the pixel [x-0.5, x+0.5] of a unit-area Gaussian (centre u, sigma s)
-    and its derivatives with respect to u and s."""
+@njit(cache=True, inline="always")
+def _int_gauss(z0, n, u, s, sc, r):
+    """Pixel integrals of a unit-area Gaussian (centre u, sigma s) over the pixels
+    [z - 0.5, z + 0.5], z = z0 .. z0 + n - 1, and their derivatives with respect to u and s, into
+    ``sc[r, :n]``, ``sc[r + 1, :n]`` and ``sc[r + 2, :n]``.
+
+    Each pixel edge's erf and Gaussian are computed once and shared by the two pixels it bounds:
+    ``(z + 0.5) - u`` and ``((z + 1) - 0.5) - u`` are the same double (the integers and halves
+    are exact), so the values are those of the pixel-by-pixel formula, bit for bit, with n + 1
+    instead of 2 n erf and exp.
+    """
     r2s = 1.0 / (math.sqrt(2.0) * s)
-    a = (x + 0.5 - u) * r2s
-    b = (x - 0.5 - u) * r2s
-    val = 0.5 * (math.erf(a) - math.erf(b))
     c = 1.0 / math.sqrt(2.0 * math.pi) / s
-    ga = c * math.exp(-a * a)
+    eb = float(z0) - 0.5 - u  # the lower edge's offset from the centre
+    b = eb * r2s
+    erb = math.erf(b)
     gb = c * math.exp(-b * b)
-    du = -(ga - gb)
-    ds = -(ga * (x + 0.5 - u) - gb * (x - 0.5 - u)) / s
-    return val, du, ds
+    for i in range(n):
+        ea = float(z0 + i) + 0.5 - u  # the upper edge
+        a = ea * r2s
+        era = math.erf(a)
+        ga = c * math.exp(-a * a)
+        sc[r, i] = 0.5 * (era - erb)
+        sc[r + 1, i] = -(ga - gb)
+        sc[r + 2, i] = -(ga * ea - gb * eb) / s
+        eb = ea
+        erb = era
+        gb = ga
 
 
-@njit(cache=True)
-def _solve_small(a, b, x):
-    """x = a^-1 b by Gaussian elimination with partial pivoting (a and b are overwritten), as
-    LAPACK's gesv does; False when a is singular.  (``np.linalg.solve`` would cost seconds of
-    numba compilation for one 4x4 system.)"""
-    n = b.shape[0]
+@njit(cache=True, inline="always")
+def _solve_small(a, r0, n):
+    """Solve the n x n system in ``a[r0:r0 + n, :n]`` with right-hand side ``a[r0:r0 + n, n]``
+    into ``a[r0:r0 + n, n + 1]`` by Gaussian elimination with partial pivoting (the matrix and
+    right-hand side are overwritten), as LAPACK's gesv does; False when the matrix is singular.
+    (``np.linalg.solve`` would cost seconds of numba compilation for one 4x4 system; 2-D indexing
+    of one scratch array, not views: numba reference-counts every view.)"""
     for c in range(n):
         piv = c
         for r in range(c + 1, n):
-            if abs(a[r, c]) > abs(a[piv, c]):
+            if abs(a[r0 + r, c]) > abs(a[r0 + piv, c]):
                 piv = r
-        if not abs(a[piv, c]) > 0.0:
+        if not abs(a[r0 + piv, c]) > 0.0:
             return False
         if piv != c:
-            for q in range(n):
-                t = a[c, q]
-                a[c, q] = a[piv, q]
-                a[piv, q] = t
-            t = b[c]
-            b[c] = b[piv]
-            b[piv] = t
+            for q in range(n + 1):
+                t = a[r0 + c, q]
+                a[r0 + c, q] = a[r0 + piv, q]
+                a[r0 + piv, q] = t
         for r in range(c + 1, n):
-            m = a[r, c] / a[c, c]
-            for q in range(c, n):
-                a[r, q] -= m * a[c, q]
-            b[r] -= m * b[c]
+            m = a[r0 + r, c] / a[r0 + c, c]
+            for q in range(c + 1, n + 1):  # (column c itself is not read again)
+                a[r0 + r, q] -= m * a[r0 + c, q]
     for c in range(n - 1, -1, -1):
-        t = b[c]
+        t = a[r0 + c, n]
         for q in range(c + 1, n):
-            t -= a[c, q] * x[q]
-        x[c] = t / a[c, c]
+            t -= a[r0 + c, q] * a[r0 + q, n + 1]
+        a[r0 + c, n + 1] = t / a[r0 + c, c]
     return True
 
 
 @njit(cache=True)
-def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, H, W):
+def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, sc, H, W):
     """Gauss-Newton fit of bg + A * Ix(u; s) * Iy(v; s) to the raw block around (yc, xc).
 
-    Returns (u, v) in pixels; falls back to (u0, v0) when the fit diverges.
+    Returns (u, v) in pixels; falls back to (u0, v0) when the fit diverges.  ``sc`` is scratch
+    of at least 12 rows of 2 PRECISE_RADIUS + 1 columns (the frame's ``scr``, which the ``gauss``
+    estimator uses otherwise): no allocation per dot.  Rows 0-2 hold Ix and its derivatives
+    with respect to u and s, rows 3-5 Iy and its derivatives with respect to v and s, rows 6-7
+    A Ix and A dIx/du (the products the model and the Jacobian share, taken once a column), rows
+    8-11 the normal equations and their solution.  The normal equations are summed in scalars
+    (all 16 entries: (w J_p) J_q and (w J_q) J_p round differently), with the operations and the
+    summation order of the array version, so the result is the same to the bit.
     """
     R = PRECISE_RADIUS
     u = u0
@@ -297,49 +315,73 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, H, W):
     x1 = min(xc + R, W - 1)
     nx = x1 - x0 + 1
     ny = y1 - y0 + 1
-    gx = np.empty(nx)
-    gxu = np.empty(nx)
-    gxs = np.empty(nx)
-    gy = np.empty(ny)
-    gyv = np.empty(ny)
-    gys = np.empty(ny)
-    JTJ = np.empty((4, 4))
-    JTr = np.empty(4)
-    J = np.empty(4)
-    delta = np.empty(4)
     for it in range(PRECISE_ITERS):
+        for ax in range(2):  # one call site: inlined once
+            if ax == 0:
+                z0, nz, c, r = x0, nx, u, 0
+            else:
+                z0, nz, c, r = y0, ny, v, 3
+            _int_gauss(z0, nz, c, s, sc, r)
         for i in range(nx):
-            gx[i], gxu[i], gxs[i] = _int_gauss(float(x0 + i), u, s)
+            sc[6, i] = A * sc[0, i]
+            sc[7, i] = A * sc[1, i]
+        t0 = t1 = t2 = t3 = 0.0
+        a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = 0.0
+        a20 = a21 = a22 = a23 = a30 = a31 = a32 = a33 = 0.0
         for j in range(ny):
-            gy[j], gyv[j], gys[j] = _int_gauss(float(y0 + j), v, s)
-        JTJ[:, :] = 0.0
-        JTr[:] = 0.0
-        for j in range(ny):
+            y = y0 + j
+            gy = sc[3, j]
+            gyv = sc[4, j]
+            gys = sc[5, j]
             for i in range(nx):
-                y = y0 + j
                 x = x0 + i
                 b = _bg_at(bg, y, x)
-                m = A * gx[i] * gy[j]
-                r = float(img[y, x]) - b - m
+                agx = sc[6, i]
+                gx = sc[0, i]
+                m = agx * gy
+                rr = float(img[y, x]) - b - m
                 mv = m + b
                 w = 1.0 / (read_var + (mv if mv > 0.0 else 0.0) / gain)
-                J[0] = A * gxu[i] * gy[j]
-                J[1] = A * gx[i] * gyv[j]
-                J[2] = gx[i] * gy[j]
-                J[3] = A * (gxs[i] * gy[j] + gx[i] * gys[j])
-                for p in range(4):
-                    JTr[p] += w * J[p] * r
-                    for q in range(4):
-                        JTJ[p, q] += w * J[p] * J[q]
+                J0 = sc[7, i] * gy
+                J1 = agx * gyv
+                J2 = gx * gy
+                J3 = A * (sc[2, i] * gy + gx * gys)
+                w0 = w * J0
+                w1 = w * J1
+                w2 = w * J2
+                w3 = w * J3
+                t0 += w0 * rr
+                t1 += w1 * rr
+                t2 += w2 * rr
+                t3 += w3 * rr
+                a00 += w0 * J0
+                a01 += w0 * J1
+                a02 += w0 * J2
+                a03 += w0 * J3
+                a10 += w1 * J0
+                a11 += w1 * J1
+                a12 += w1 * J2
+                a13 += w1 * J3
+                a20 += w2 * J0
+                a21 += w2 * J1
+                a22 += w2 * J2
+                a23 += w2 * J3
+                a30 += w3 * J0
+                a31 += w3 * J1
+                a32 += w3 * J2
+                a33 += w3 * J3
         # small Levenberg damping for robustness
-        for p in range(4):
-            JTJ[p, p] *= 1.0 + 1e-6
-        if not _solve_small(JTJ, JTr, delta):
+        dmp = 1.0 + 1e-6
+        sc[8, 0], sc[8, 1], sc[8, 2], sc[8, 3], sc[8, 4] = a00 * dmp, a01, a02, a03, t0
+        sc[9, 0], sc[9, 1], sc[9, 2], sc[9, 3], sc[9, 4] = a10, a11 * dmp, a12, a13, t1
+        sc[10, 0], sc[10, 1], sc[10, 2], sc[10, 3], sc[10, 4] = a20, a21, a22 * dmp, a23, t2
+        sc[11, 0], sc[11, 1], sc[11, 2], sc[11, 3], sc[11, 4] = a30, a31, a32, a33 * dmp, t3
+        if not _solve_small(sc, 8, 4):
             return u0, v0
-        u += delta[0]
-        v += delta[1]
-        A += delta[2]
-        s += delta[3]
+        u += sc[8, 5]
+        v += sc[9, 5]
+        A += sc[10, 5]
+        s += sc[11, 5]
         if not (abs(u - u0) < 1.5 and abs(v - v0) < 1.5 and A > 0.0 and 0.3 < s < 5.0):
             return u0, v0
     return u, v
@@ -744,7 +786,7 @@ def _refine(img, bg, yc, xc, bgc, estimator, read_var, gain, blk, f, scr, H, W):
     v = yc + dy
     if estimator == EST_PRECISE:
         peak = blk[4] / 16.0 - bgc
-        u, v = _precise_fit(img, bg, yc, xc, u, v, peak, read_var, gain, H, W)
+        u, v = _precise_fit(img, bg, yc, xc, u, v, peak, read_var, gain, scr, H, W)
     elif estimator == EST_GAUSS:
         u, v = _marginal_fit(img, bg, yc, xc, u, v, read_var, gain, scr, H, W)
     return u, v
@@ -1156,7 +1198,8 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     f = np.empty((3, 3))
     pend = np.empty((64, 15))  # flushed through _finish when full
     npend = 0
-    scr = np.empty((8, 2 * MARGINAL_RADIUS + 2))
+    # the gauss fits' scratch (8 rows), or the precise fit's (12 rows): one estimator a frame
+    scr = np.empty((12, 2 * max(MARGINAL_RADIUS, PRECISE_RADIUS) + 2))
     n_found = 0
     n_rej = 0
     nw = W // 8 if use_words else 1
