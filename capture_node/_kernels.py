@@ -294,13 +294,18 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, sc, H, W):
     """Gauss-Newton fit of bg + A * Ix(u; s) * Iy(v; s) to the raw block around (yc, xc).
 
     Returns (u, v) in pixels; falls back to (u0, v0) when the fit diverges.  ``sc`` is scratch
-    of at least 12 rows of 2 PRECISE_RADIUS + 1 columns (the frame's ``scr``, which the ``gauss``
-    estimator uses otherwise): no allocation per dot.  Rows 0-2 hold Ix and its derivatives
-    with respect to u and s, rows 3-5 Iy and its derivatives with respect to v and s, rows 6-7
-    A Ix and A dIx/du (the products the model and the Jacobian share, taken once a column), rows
-    8-11 the normal equations and their solution.  The normal equations are summed in scalars
-    (all 16 entries: (w J_p) J_q and (w J_q) J_p round differently), with the operations and the
-    summation order of the array version, so the result is the same to the bit.
+    of at least 20 rows of (2 PRECISE_RADIUS + 1)^2 columns (the frame's ``scr``, which the
+    ``gauss`` estimator uses otherwise): no allocation per dot.  Rows 0-2 hold Ix and its
+    derivatives with respect to u and s, rows 3-5 Iy and its derivatives with respect to v and s,
+    rows 6-7 A Ix and A dIx/du (the products the model and the Jacobian share, taken once a
+    column), rows 8-11 the normal equations and their solution, rows 12-19 the weighted Jacobian
+    w J_p and the Jacobian J_q of each pixel of the block.  The normal equations are summed in
+    scalars, the right-hand side while the Jacobian is computed and JTJ from rows 12-19 in two
+    more passes of eight sums each (0.87 x the time of twenty sums in one loop, which need more
+    than the 16 vector registers: presumably their spills cost more than rows 12-19's stores).
+    All 16 entries are summed ((w J_p) J_q and (w J_q) J_p round differently), with the
+    operations and the summation order of the array version, so the result is the same to the
+    bit.
     """
     R = PRECISE_RADIUS
     u = u0
@@ -328,6 +333,7 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, sc, H, W):
         t0 = t1 = t2 = t3 = 0.0
         a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = 0.0
         a20 = a21 = a22 = a23 = a30 = a31 = a32 = a33 = 0.0
+        k = 0
         for j in range(ny):
             y = y0 + j
             gy = sc[3, j]
@@ -354,22 +360,45 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, sc, H, W):
                 t1 += w1 * rr
                 t2 += w2 * rr
                 t3 += w3 * rr
-                a00 += w0 * J0
-                a01 += w0 * J1
-                a02 += w0 * J2
-                a03 += w0 * J3
-                a10 += w1 * J0
-                a11 += w1 * J1
-                a12 += w1 * J2
-                a13 += w1 * J3
-                a20 += w2 * J0
-                a21 += w2 * J1
-                a22 += w2 * J2
-                a23 += w2 * J3
-                a30 += w3 * J0
-                a31 += w3 * J1
-                a32 += w3 * J2
-                a33 += w3 * J3
+                sc[12, k] = w0
+                sc[13, k] = w1
+                sc[14, k] = w2
+                sc[15, k] = w3
+                sc[16, k] = J0
+                sc[17, k] = J1
+                sc[18, k] = J2
+                sc[19, k] = J3
+                k += 1
+        for k in range(nx * ny):
+            w0 = sc[12, k]
+            w1 = sc[13, k]
+            J0 = sc[16, k]
+            J1 = sc[17, k]
+            J2 = sc[18, k]
+            J3 = sc[19, k]
+            a00 += w0 * J0
+            a01 += w0 * J1
+            a02 += w0 * J2
+            a03 += w0 * J3
+            a10 += w1 * J0
+            a11 += w1 * J1
+            a12 += w1 * J2
+            a13 += w1 * J3
+        for k in range(nx * ny):
+            w2 = sc[14, k]
+            w3 = sc[15, k]
+            J0 = sc[16, k]
+            J1 = sc[17, k]
+            J2 = sc[18, k]
+            J3 = sc[19, k]
+            a20 += w2 * J0
+            a21 += w2 * J1
+            a22 += w2 * J2
+            a23 += w2 * J3
+            a30 += w3 * J0
+            a31 += w3 * J1
+            a32 += w3 * J2
+            a33 += w3 * J3
         # small Levenberg damping for robustness
         dmp = 1.0 + 1e-6
         sc[8, 0], sc[8, 1], sc[8, 2], sc[8, 3], sc[8, 4] = a00 * dmp, a01, a02, a03, t0
@@ -1198,8 +1227,9 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     f = np.empty((3, 3))
     pend = np.empty((64, 15))  # flushed through _finish when full
     npend = 0
-    # the gauss fits' scratch (8 rows), or the precise fit's (12 rows): one estimator a frame
-    scr = np.empty((12, 2 * max(MARGINAL_RADIUS, PRECISE_RADIUS) + 2))
+    # the gauss fits' scratch (8 rows) or the precise fit's (20 rows of one value a pixel of its
+    # block): one estimator a frame
+    scr = np.empty((20, max(2 * MARGINAL_RADIUS + 2, (2 * PRECISE_RADIUS + 1) ** 2)))
     n_found = 0
     n_rej = 0
     nw = W // 8 if use_words else 1
