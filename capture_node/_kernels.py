@@ -26,7 +26,8 @@ arguments with atomics on every call (an inlined one too, once per dot, when its
 at one site from their second steps, blurred first; the ``gauss`` column and row fits of a full
 block are interleaved (their divisions overlap), with the same operations as one by one, in a
 called leaf (``_joint_fit``: float arguments and the scratch array, so it is compiled once, not
-once per frame dtype).
+once per frame dtype).  The ``precise`` fit works in the frame's scratch array ``scr`` (no
+allocation per dot), each pixel edge's erf and Gaussian computed once.
 
 Blurred values are int32 in units of 1/16 DN (exact), so ties are exact and the tie-breaking
 deterministic: a pixel is a dot when its blurred value is greater than all 8 neighbours; a
@@ -301,7 +302,7 @@ def _precise_fit(img, bg, yc, xc, u0, v0, amp0, read_var, gain, sc, H, W):
     column), rows 8-11 the normal equations and their solution, rows 12-19 the weighted Jacobian
     w J_p and the Jacobian J_q of each pixel of the block.  The normal equations are summed in
     scalars, the right-hand side while the Jacobian is computed and JTJ from rows 12-19 in two
-    more passes of eight sums each (0.87 x the time of twenty sums in one loop, which need more
+    more passes of eight sums each (0.88 x the time of twenty sums in one loop, which need more
     than the 16 vector registers: presumably their spills cost more than rows 12-19's stores).
     All 16 entries are summed ((w J_p) J_q and (w J_q) J_p round differently), with the
     operations and the summation order of the array version, so the result is the same to the
