@@ -1228,9 +1228,12 @@ def detect_frame(img, words, use_words, bg, mask, use_mask, params, visit, out):
     f = np.empty((3, 3))
     pend = np.empty((64, 15))  # flushed through _finish when full
     npend = 0
-    # the gauss fits' scratch (8 rows) or the precise fit's (20 rows of one value a pixel of its
-    # block): one estimator a frame
-    scr = np.empty((20, max(2 * MARGINAL_RADIUS + 2, (2 * PRECISE_RADIUS + 1) ** 2)))
+    # the gauss fits' scratch, or the precise fit's (20 rows of one value a pixel of its block):
+    # one estimator a frame, and the precise one's 7.8 KB only when it runs
+    if estimator == EST_PRECISE:
+        scr = np.empty((20, (2 * PRECISE_RADIUS + 1) ** 2))
+    else:
+        scr = np.empty((8, 2 * MARGINAL_RADIUS + 2))
     n_found = 0
     n_rej = 0
     nw = W // 8 if use_words else 1
