@@ -186,6 +186,20 @@ def test_strip_word_path_matches_reference(thr):
     assert d.last_rejected == rej
 
 
+def _matches_reference(img, thr, estimator):
+    """Assert the kernel's dots and rejected count on ``img`` (background 8 DN, lax shape limits)
+    equal the reference's; returns the number of dots."""
+    H, W = img.shape
+    kw = dict(estimator=estimator, max_dots=4096, max_width_px=40.0, max_elongation=40.0)
+    d = Detector(W, H, threshold=thr, background=8.0, **kw)
+    got = d.detect(img)
+    ref, over, rej = detect_reference(img, thr, 8.0, return_counts=True, **kw)
+    assert got.shape == ref.shape, (W, H, thr)
+    np.testing.assert_allclose(got, ref, atol=2e-4)
+    assert d.last_rejected == rej
+    return len(ref)
+
+
 def test_word_path_random_blobs_at_edges_and_strip_boundaries_match_reference():
     """Word path (uint8, width % 8 == 0) on small frames with random rectangular blobs, many of
     them wider than 16 columns, cut by the frame's edges or by strip boundaries, against the
@@ -205,14 +219,7 @@ def test_word_path_random_blobs_at_edges_and_strip_boundaries_match_reference():
             blk[...] = np.maximum(blk, rng.integers(40, 255, blk.shape))
         thr = float(rng.choice([6.0, 20.0, 60.0]))
         est = str(rng.choice(["logparabola", "gauss"]))
-        kw = dict(max_dots=4096, max_width_px=40.0, max_elongation=40.0)
-        d = Detector(W, H, threshold=thr, background=8.0, estimator=est, **kw)
-        got = d.detect(img)
-        ref, over, rej = detect_reference(img, thr, 8.0, estimator=est, return_counts=True, **kw)
-        assert got.shape == ref.shape, (W, H, thr)
-        np.testing.assert_allclose(got, ref, atol=2e-4)
-        assert d.last_rejected == rej
-        checked += len(ref)
+        checked += _matches_reference(img, thr, est)
     assert checked > 400
     # cold pixels at exactly the raw threshold beside a few hot ones: blurred maxima at the very
     # edge of the hot pixels' dilated bounding box, where a box one pixel short misses dots
@@ -228,14 +235,7 @@ def test_word_path_random_blobs_at_edges_and_strip_boundaries_match_reference():
             u = rng.random(p.shape)
             p[u < 0.7] = rt
             p[u < 0.1] = rt + 1
-        kw = dict(estimator="logparabola", max_dots=4096, max_width_px=40.0, max_elongation=40.0)
-        d = Detector(W, H, threshold=20.0, background=8.0, **kw)
-        got = d.detect(img)
-        ref, over, rej = detect_reference(img, 20.0, 8.0, return_counts=True, **kw)
-        assert got.shape == ref.shape, (W, H)
-        np.testing.assert_allclose(got, ref, atol=2e-4)
-        assert d.last_rejected == rej
-        edge_dots += len(ref)
+        edge_dots += _matches_reference(img, 20.0, "logparabola")
     assert edge_dots > 200
 
 
